@@ -1,0 +1,382 @@
+"""Behaviour tests of td3fg.py: the equations as coded, the env plumbing, and short real runs.
+
+Run: pytest -q test_td3fg.py
+"""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import td3fg
+
+HAMMER = "AdroitHandHammer-v1"
+DOOR = "AdroitHandDoor-v1"
+# A run small enough for a test: tiny networks, a few hundred steps, 1-episode evaluations.
+TINY = ["--hidden-sizes", "32", "32", "--bc-steps", "50", "--batch-size", "32", "--buffer-size", "5000",
+        "--learning-starts", "200", "--eval-episodes", "1", "--log-every", "100", "--torch-threads", "1"]
+
+
+def run(tmp_path, *flags, name="run"):
+    td3fg.main(["--runs-dir", str(tmp_path), "--run-name", name, *TINY, *flags])
+    return tmp_path / name
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# --- schedules, Eq. (7) and (9) ---------------------------------------------------------------------------
+def test_schedule_at_0_t1_tmax_and_past():
+    t_max, t1 = 1000, 500
+    w = td3fg.schedule(0, t_max, t1, t1)
+    assert (w.alpha, w.beta, w.eps, w.delta) == (1.0, 1.0, 1.0, 0.0)
+    w = td3fg.schedule(250, t_max, t1, t1)
+    assert (w.alpha, w.beta, w.eps, w.delta) == pytest.approx((0.5, 0.5, 0.75, 0.25))
+    w = td3fg.schedule(t1, t_max, t1, t1)
+    assert (w.alpha, w.beta, w.eps, w.delta) == pytest.approx((0.0, 0.0, 0.5, 0.5))
+    for t in (t_max, 2 * t_max):
+        w = td3fg.schedule(t, t_max, t1, t1)
+        assert (w.alpha, w.beta, w.eps, w.delta) == (0.0, 0.0, 0.0, 1.0)
+
+
+def test_schedule_t1_and_t2_are_separate():
+    w = td3fg.schedule(300, 1000, 400, 600)
+    assert w.alpha == pytest.approx(0.25) and w.beta == pytest.approx(0.5)
+
+
+def test_schedule_floors_bound_alpha_and_eps_only():
+    w = td3fg.schedule(1000, 1000, 500, 500, explore_floor=0.2, bc_floor=0.1)
+    assert (w.alpha, w.beta, w.eps, w.delta) == pytest.approx((0.2, 0.0, 0.1, 0.9))
+    w = td3fg.schedule(0, 1000, 500, 500, explore_floor=0.2, bc_floor=0.1)
+    assert (w.alpha, w.eps) == (1.0, 1.0)  # floors never raise a weight above the paper's value
+
+
+# --- OU noise, Eq. (5) ------------------------------------------------------------------------------------
+def test_ou_reverts_to_its_mean_without_diffusion():
+    x = np.array([1.0, -2.0])
+    theta, mu, dt = 0.15, 0.3, 0.5
+    for n in range(1, 201):
+        x = td3fg.ou_step(x, np.random.default_rng(0), theta, mu, 0.0, dt)
+    expected = mu + (np.array([1.0, -2.0]) - mu) * (1 - theta * dt) ** 200
+    np.testing.assert_allclose(x, expected)
+    assert np.all(np.abs(x - mu) < 1e-5)
+
+
+def test_ou_stationary_spread_and_reset():
+    rng = np.random.default_rng(0)
+    theta, sigma, dt = 0.15, 0.2, 0.1
+    x = td3fg.ou_reset(4000, 0.0)
+    for _ in range(2000):  # about 30 relaxation times
+        x = td3fg.ou_step(x, rng, theta, 0.0, sigma, dt)
+    # Euler-Maruyama's stationary variance: sigma^2 dt / (1 - (1 - theta dt)^2)
+    expected_std = math.sqrt(sigma**2 * dt / (1 - (1 - theta * dt) ** 2))
+    assert abs(x.mean()) < 0.05
+    assert x.std() == pytest.approx(expected_std, rel=0.05)
+    np.testing.assert_array_equal(td3fg.ou_reset(3, 0.5), [0.5, 0.5, 0.5])
+
+
+def test_ou_increments_are_gaussian_with_variance_sigma2_dt():
+    rng = np.random.default_rng(1)
+    x0 = np.zeros(100_000)
+    step = td3fg.ou_step(x0, rng, 0.15, 0.0, 0.2, 0.01)
+    assert step.std() == pytest.approx(0.2 * 0.1, rel=0.02)
+
+
+# --- exploration action, Eq. (7) ---------------------------------------------------------------------------
+def test_exploration_action_is_eq7_for_fixed_noise():
+    pi, ou, g = np.array([0.1, -0.2, 0.3]), np.array([0.05, 0.1, -0.4]), np.array([0.4, 0.2, -0.1])
+    low, high = -np.ones(3), np.ones(3)
+    w = td3fg.schedule(100, 1000, 500, 500)  # alpha = beta = 0.8
+    a = td3fg.exploration_action(pi, ou, g, w, low, high)
+    np.testing.assert_allclose(a, pi + 0.8 * ou + 0.8 * g)
+    mixed = td3fg.exploration_action(pi, ou, g, w, low, high, generator_bias="mix")
+    np.testing.assert_allclose(mixed, 0.2 * pi + 0.8 * ou + 0.8 * g)
+
+
+def test_exploration_action_is_clipped_and_adds_g_on_top_of_pi():
+    g = np.array([0.9, -0.9])
+    w = td3fg.schedule(0, 1000, 500, 500)
+    # once pi imitates G, Eq. (7) as written asks for about 2 * G(s): the bounds cut it
+    a = td3fg.exploration_action(g, np.zeros(2), g, w, -np.ones(2), np.ones(2))
+    np.testing.assert_array_equal(a, [1.0, -1.0])
+    after = td3fg.exploration_action(np.array([0.3, 0.1]), np.ones(2), g, td3fg.schedule(500, 1000, 500, 500),
+                                     -np.ones(2), np.ones(2))
+    np.testing.assert_allclose(after, [0.3, 0.1])  # past T1 = T2 only pi(s) acts
+
+
+# --- actor loss, Eq. (9) ------------------------------------------------------------------------------------
+def test_actor_loss_is_eq9():
+    pi = torch.tensor([[0.1, 0.2], [0.3, -0.4]])
+    g = torch.tensor([[0.0, 0.0], [0.5, 0.0]])
+    q1 = torch.tensor([10.0, -30.0])
+    bc = ((0.1**2 + 0.2**2) + (0.2**2 + 0.4**2)) / 2
+    w = td3fg.schedule(250, 1000, 500, 500)  # eps 0.75, delta 0.25
+    loss, bc_term = td3fg.td3fg_actor_loss(pi, g, q1, w.eps, w.delta, q_norm=False)
+    assert bc_term.item() == pytest.approx(bc)
+    assert loss.item() == pytest.approx(0.75 * bc - 0.25 * (-10.0))
+    loss, _ = td3fg.td3fg_actor_loss(pi, g, q1, w.eps, w.delta, q_norm=True)
+    assert loss.item() == pytest.approx(0.75 * bc - 0.25 * (-10.0 / 20.0))
+
+
+def test_q_norm_scale_is_detached():
+    q1 = torch.tensor([2.0, 6.0], requires_grad=True)
+    pi = torch.zeros(2, 1, requires_grad=True)
+    loss, _ = td3fg.td3fg_actor_loss(pi, torch.zeros(2, 1), q1, 0.0, 1.0, q_norm=True)
+    loss.backward()
+    np.testing.assert_allclose(q1.grad.numpy(), [-1 / 8, -1 / 8])  # d(-mean q / 4)/dq, the 4 held fixed
+
+
+def test_actor_update_at_t0_moves_pi_toward_g():
+    torch.manual_seed(0)
+    low, high = -np.ones(3, np.float32), np.ones(3, np.float32)
+    actor = td3fg.Actor(5, 3, [32, 32], low, high)
+    generator = td3fg.Actor(5, 3, [32, 32], low, high)
+    critic = td3fg.TwinCritic(5, 3, [32, 32])
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    obs = torch.randn(64, 5)
+    w = td3fg.schedule(0, 1000, 500, 500)
+    distance = lambda: td3fg.bc_loss(actor(obs), generator(obs)).item()
+    before = distance()
+    for _ in range(20):
+        loss, _ = td3fg.td3fg_actor_loss(actor(obs), generator(obs).detach(), critic(obs, actor(obs))[0],
+                                         w.eps, w.delta, q_norm=True)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert distance() < 0.5 * before
+
+
+# --- generator, Eq. (4) -------------------------------------------------------------------------------------
+def test_generator_bc_loss_drops_on_a_shipped_dataset():
+    env = td3fg.make_env(DOOR)
+    demos = td3fg.load_demos("local/door/weak-v0", 100, 0, env)
+    assert demos["obs"].shape == (20_000, 39) and demos["actions"].shape == (20_000, 28)
+    obs, actions = torch.as_tensor(demos["obs"]), torch.as_tensor(demos["actions"])
+    torch.manual_seed(0)
+    g = td3fg.Actor(39, 28, [64, 64], env.action_space.low, env.action_space.high)
+    with torch.no_grad():
+        initial = td3fg.bc_loss(g(obs), actions).item()
+    final = td3fg.train_generator(g, obs, actions, 300, 256, 1e-3, torch.Generator().manual_seed(0))
+    assert final < 0.5 * initial
+
+
+def test_num_demos_subsamples_by_seed():
+    env = td3fg.make_env(HAMMER)
+    a = td3fg.load_demos("local/hammer/weak-v0", 10, 0, env)
+    b = td3fg.load_demos("local/hammer/weak-v0", 10, 0, env)
+    c = td3fg.load_demos("local/hammer/weak-v0", 10, 1, env)
+    assert len(a["returns"]) == 10 and a["obs"].shape == (2000, 46)
+    np.testing.assert_array_equal(a["returns"], b["returns"])
+    assert not np.array_equal(a["returns"], c["returns"])
+    assert a["ref_scores"] == pytest.approx((-274.856578, 12794.134825156867))
+
+
+# --- Adroit reward correction ---------------------------------------------------------------------------------
+def d4rl_hammer_reward(u):
+    """D4RL's hammer-v0 dense reward, computed from the simulator's state."""
+    d = u.data
+    hamm, palm = d.body("Object").xpos, d.site("S_grasp").xpos
+    head, nail, goal = d.site("tool").xpos, d.site("S_target").xpos, d.site("nail_goal").xpos
+    r = -0.1 * np.linalg.norm(palm - hamm) - np.linalg.norm(head - nail) - 10 * np.linalg.norm(nail - goal)
+    r -= 1e-2 * np.linalg.norm(d.qvel)
+    r += 2 if hamm[2] > 0.04 and head[2] > 0.04 else 0
+    dist = np.linalg.norm(nail - goal)
+    return r + (25 if dist < 0.02 else 0) + (75 if dist < 0.01 else 0)
+
+
+def d4rl_door_reward(u):
+    """D4RL's door-v0 dense reward, computed from the simulator's state."""
+    d = u.data
+    handle, palm = d.site("S_handle").xpos, d.site("S_grasp").xpos
+    door = d.qpos[u.model.jnt_qposadr[u.model.joint("door_hinge").id]]
+    r = -0.1 * np.linalg.norm(palm - handle) - 0.1 * (door - 1.57) ** 2 - 1e-5 * np.sum(d.qvel**2)
+    return r + (2 if door > 0.2 else 0) + (8 if door > 1.0 else 0) + (10 if door > 1.35 else 0)
+
+
+@pytest.mark.parametrize("env_id, d4rl_reward", [(HAMMER, d4rl_hammer_reward), (DOOR, d4rl_door_reward)])
+def test_reward_correction_gives_d4rl_reward(env_id, d4rl_reward):
+    env = td3fg.make_env(env_id)
+    assert isinstance(env, td3fg.D4RLRewardCorrection)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        _, reward, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        assert reward == pytest.approx(d4rl_reward(env.unwrapped), abs=1e-9)
+
+
+def test_reward_correction_off_by_flag_and_not_on_mujoco():
+    assert not isinstance(td3fg.make_env(HAMMER, reward_correction=False), td3fg.D4RLRewardCorrection)
+    assert not isinstance(td3fg.make_env("HalfCheetah-v5"), td3fg.D4RLRewardCorrection)
+
+
+def test_fixed_env_source_is_detected():
+    assert td3fg.PALM_REWARD_BUG.search("reward = 0.1 * np.linalg.norm(palm_pos - hamm_pos)")
+    assert not td3fg.PALM_REWARD_BUG.search("reward = -0.1 * np.linalg.norm(palm_pos - hamm_pos)")
+
+
+# --- TD3 pieces -----------------------------------------------------------------------------------------------
+def test_td_target_bootstraps_through_truncation_not_termination():
+    reward = torch.tensor([1.0, 1.0])
+    next_q = torch.tensor([[5.0, 5.0], [3.0, 7.0]])  # (critics, batch)
+    terminated = torch.tensor([0.0, 1.0])  # a truncated transition is stored with terminated = 0
+    y = td3fg.td_target(reward, next_q, terminated, gamma=0.9)
+    np.testing.assert_allclose(y.numpy(), [1.0 + 0.9 * 3.0, 1.0])
+
+
+def test_twin_critic_equals_two_separate_critics():
+    torch.manual_seed(0)
+    critic = td3fg.TwinCritic(4, 2, [16, 16])
+    obs, act = torch.randn(8, 4), torch.randn(8, 2, requires_grad=True)
+    q = critic(obs, act)
+    for i in range(2):
+        x = torch.cat([obs, act], -1)
+        for j, (w, b) in enumerate(zip(critic.weights, critic.biases)):
+            x = x @ w[i] + b[i]
+            x = torch.relu(x) if j < 2 else x
+        torch.testing.assert_close(q[i], x.squeeze(-1))
+    torch.testing.assert_close(critic(obs, act, num_critics=1)[0], q[0])
+    assert not torch.equal(q[0], q[1])  # independently initialised
+
+
+def test_replay_buffer_wraps_and_returns_what_was_stored():
+    rb = td3fg.ReplayBuffer(3, 2, 1, "cpu")
+    for i in range(5):
+        rb.add(np.full(2, i), np.full(1, -i), float(i), np.full(2, i + 1), i == 4)
+    assert rb.size == 3 and rb.pos == 2
+    batch = rb.get(torch.tensor([0, 1, 2]))
+    np.testing.assert_array_equal(batch["rewards"].numpy(), [3.0, 4.0, 2.0])
+    np.testing.assert_array_equal(batch["terminations"].numpy(), [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(batch["next_obs"][:, 0].numpy(), [4.0, 5.0, 3.0])
+
+
+# --- real runs --------------------------------------------------------------------------------------------------
+def test_short_run_writes_eval_csv_tensorboard_and_args(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", HAMMER, "--total-timesteps", "500", "--eval-every", "200")
+    rows = read_csv(run_dir / "eval.csv")
+    assert [int(r["step"]) for r in rows] == [200, 400, 500]  # every --eval-every and at the end
+    assert all(float(r["normalized"]) == pytest.approx(100 * (float(r["return_mean"]) + 274.856578)
+                                                       / (12794.134825156867 + 274.856578)) for r in rows)
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    saved = json.loads((run_dir / "args.json").read_text())
+    assert saved["args"]["seed"] == 0 and "torch" in saved["versions"]
+    out = capsys.readouterr().out
+    assert "generator:" in out and "BC loss" in out and out.count("steps/s") == 3
+
+
+def test_replay_stores_real_final_obs_and_termination_not_truncation(tmp_path):
+    # Walker2d falls (termination) and Adroit only times out (truncation after 200 steps)
+    for env_id in ("Walker2d-v5", HAMMER):
+        run_dir = run(tmp_path, "--env-id", env_id, "--total-timesteps", "450", "--eval-every", "450",
+                      "--learning-starts", "1000", name=env_id)
+        rb = torch.load(run_dir / "checkpoint.pt", weights_only=False)["replay_buffer"]["data"]
+        continues = (rb["next_obs"][:-1] == rb["obs"][1:]).all(dim=1)
+        if env_id == HAMMER:
+            assert rb["terminations"].sum() == 0
+            assert (~continues).nonzero().flatten().tolist() == [199, 399]  # a reset after each time limit
+        else:
+            ends = (~continues).nonzero().flatten()
+            assert len(ends) > 0 and rb["terminations"][ends].all()  # every reset followed a fall
+            assert rb["terminations"].sum() == len(ends) + rb["terminations"][-1]
+
+
+def test_same_seed_gives_same_losses_and_returns(tmp_path):
+    flags = ["--env-id", DOOR, "--total-timesteps", "400", "--eval-every", "400"]
+    a, b = run(tmp_path, *flags, name="a"), run(tmp_path, *flags, name="b")
+    load = lambda d: torch.load(d / "checkpoint.pt", weights_only=False)
+    for key in ("actor", "critic", "generator"):
+        for (name, x), y in zip(load(a)[key].items(), load(b)[key].values()):
+            torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    assert strip(read_csv(a / "eval.csv")) == strip(read_csv(b / "eval.csv"))
+
+
+def test_resume_continues_exactly(tmp_path):
+    flags = ["--runs-dir", str(tmp_path), *TINY, "--env-id", HAMMER, "--total-timesteps", "700",
+             "--eval-every", "300", "--seed", "1"]
+    td3fg.main([*flags, "--run-name", "full"])
+    stop_at_first_checkpoint([*flags, "--run-name", "cut"])  # as if killed right after step 300's checkpoint
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert [int(r["step"]) for r in read_csv(cut / "eval.csv")] == [300]
+    td3fg.main(["--resume", str(cut)])
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+    resumed, uninterrupted = read_csv(cut / "eval.csv"), read_csv(full / "eval.csv")
+    assert [int(r["step"]) for r in resumed] == [300, 600, 700]
+    assert strip(resumed) == strip(uninterrupted)
+    a, b = (torch.load(d / "checkpoint.pt", weights_only=False) for d in (cut, full))
+    assert a["step"] == b["step"] == 700
+    for key in ("actor", "critic"):
+        for (name, x), y in zip(a[key].items(), b[key].values()):
+            torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)
+    torch.testing.assert_close(a["replay_buffer"]["data"]["obs"], b["replay_buffer"]["data"]["obs"])
+
+
+def stop_at_first_checkpoint(argv):
+    """Run td3fg.main until it has written its first checkpoint, then stop it as a kill would."""
+
+    class Stop(Exception):
+        pass
+
+    original = td3fg.save_checkpoint
+
+    def save_then_stop(path, state):
+        original(path, state)
+        raise Stop
+
+    td3fg.save_checkpoint = save_then_stop
+    try:
+        with pytest.raises(Stop):
+            td3fg.main(argv)
+    finally:
+        td3fg.save_checkpoint = original
+
+
+# --- bad input: one line on stderr, exit code 2, nothing written ------------------------------------------------
+@pytest.mark.parametrize("flags, message", [
+    (["--env-id", "NoSuchEnv-v0"], "unknown env id 'NoSuchEnv-v0'"),
+    (["--dataset", "local/nothing/here-v0"], "dataset 'local/nothing/here-v0' not found under"),
+    (["--env-id", DOOR, "--dataset", "local/hammer/weak-v0"], "has observation shape (46,) but"),
+    (["--num-demos", "101"], "--num-demos 101 is more than the 100 episodes"),
+    (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+])
+def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--runs-dir", str(tmp_path / "runs"), *flags])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("td3fg.py: error: ") and message in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_missing_dataset_error_says_where_it_looked_and_how_to_get_one(capsys):
+    with pytest.raises(SystemExit):
+        td3fg.main(["--dataset", "D4RL/hammer/human-v2"])
+    err = capsys.readouterr().err
+    assert str(td3fg.DATA_ROOT) in err and "local/hammer/weak-v0" in err and "demos.py download" in err
+
+
+def test_resume_of_a_folder_without_checkpoint(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--resume", str(tmp_path)])
+    assert exit_info.value.code == 2
+    assert "no checkpoint.pt" in capsys.readouterr().err
+
+
+def test_resume_refuses_changed_flags(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "200", "--eval-every", "200")
+    with pytest.raises(SystemExit):
+        td3fg.main(["--resume", str(run_dir), "--bc-floor", "0.3"])
+    assert "--bc-floor 0.3 (saved 0.0)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
+def test_every_env_has_a_shipped_dataset_that_fits_it(env_id):
+    env = td3fg.make_env(env_id)
+    demos = td3fg.load_demos(td3fg.DEFAULT_DATASETS[env_id], 100, 0, env)
+    assert demos["obs"].shape[1:] == env.observation_space.shape
+    assert demos["actions"].shape[1:] == env.action_space.shape
+    assert len(demos["returns"]) == 100
