@@ -222,20 +222,34 @@ def data_root():
     return Path(os.environ.get("MINARI_DATASETS_PATH", DATA_ROOT))
 
 
-def load_demos(dataset_id, num_demos, seed, env):
-    """The demo transitions of `num_demos` episodes (a seeded subsample when the dataset has more), as
-    float32 arrays, and the dataset's D4RL reference scores when it has them."""
+def open_dataset(dataset_id):
+    """minari.load_dataset from data_root(), with a one-line error that says what is there instead."""
     os.environ["MINARI_DATASETS_PATH"] = str(data_root())
     import minari
 
     try:
-        dataset = minari.load_dataset(dataset_id)
+        return minari.load_dataset(dataset_id)
     except (FileNotFoundError, ValueError) as e:
         local = sorted(minari.list_local_datasets()) if data_root().is_dir() else []
         raise UserError(
             f"dataset {dataset_id!r} not found under {data_root()} ({type(e).__name__}); "
             f"local datasets: {', '.join(local) or 'none'}; get one with `python demos.py download ID` "
             f"or set MINARI_DATASETS_PATH") from None
+
+
+def subsample_episodes(episode_ids, num, seed):
+    """`num` of the episode ids, drawn without replacement by `seed`, in their original order."""
+    if num > len(episode_ids):
+        raise UserError(f"{num} episodes asked for, but the dataset has {len(episode_ids)}")
+    if num == len(episode_ids):
+        return np.asarray(episode_ids)
+    return np.sort(np.random.default_rng(seed).choice(episode_ids, num, replace=False))
+
+
+def load_demos(dataset_id, num_demos, seed, env):
+    """The demo transitions of `num_demos` episodes (a seeded subsample when the dataset has more), as
+    float32 arrays, and the dataset's D4RL reference scores when it has them."""
+    dataset = open_dataset(dataset_id)
     for what, space, expected in (("observation", dataset.observation_space, env.observation_space),
                                   ("action", dataset.action_space, env.action_space)):
         if space.shape != expected.shape:
@@ -244,9 +258,7 @@ def load_demos(dataset_id, num_demos, seed, env):
     if num_demos > dataset.total_episodes:
         raise UserError(f"--num-demos {num_demos} is more than the {dataset.total_episodes} episodes "
                         f"of {dataset_id!r}")
-    episode_ids = dataset.episode_indices
-    if num_demos < len(episode_ids):
-        episode_ids = np.sort(np.random.default_rng(seed).choice(episode_ids, num_demos, replace=False))
+    episode_ids = subsample_episodes(dataset.episode_indices, num_demos, seed)
     parts = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminations")}
     returns = []
     for episode in dataset.iterate_episodes(episode_ids):

@@ -1,4 +1,4 @@
-"""Behaviour tests of td3fg.py: the equations as coded, the env plumbing, and short real runs.
+"""Behaviour tests of td3fg.py and demos.py: the equations as coded, the env plumbing, and short real runs.
 
 Run: pytest -q test_td3fg.py
 """
@@ -6,11 +6,17 @@ Run: pytest -q test_td3fg.py
 import csv
 import json
 import math
+import os
+import shutil
+import socket
+from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
 
+import demos
 import td3fg
 
 HAMMER = "AdroitHandHammer-v1"
@@ -380,3 +386,131 @@ def test_every_env_has_a_shipped_dataset_that_fits_it(env_id):
     assert demos["obs"].shape[1:] == env.observation_space.shape
     assert demos["actions"].shape[1:] == env.action_space.shape
     assert len(demos["returns"]) == 100
+
+
+# --- demos.py ---------------------------------------------------------------------------------------------------
+@pytest.fixture
+def data_root(tmp_path, monkeypatch):
+    """A data root holding copies of two shipped datasets, so that the tests never write into data/."""
+    root = tmp_path / "data"
+    for task in ("hammer", "door"):
+        shutil.copytree(td3fg.DATA_ROOT / "local" / task, root / "local" / task)
+    shutil.copy(td3fg.DATA_ROOT / "local" / "namespace_metadata.json", root / "local")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+def demos_error(capsys, *argv):
+    with pytest.raises(SystemExit) as exit_info:
+        demos.main(list(argv))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("demos.py: error: ")
+    return err
+
+
+def hdf5_returns(path):
+    """Episode returns and successes read straight from a Minari HDF5 file, without Minari."""
+    with h5py.File(path) as f:
+        episodes = [f[k] for k in f]
+        return (np.array([ep["rewards"][()].sum() for ep in episodes]),
+                np.array([ep["infos"]["success"][()].any() for ep in episodes]))
+
+
+def test_demos_list_shows_each_dataset(data_root, capsys):
+    demos.main(["list"])
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2
+    assert lines[0].split()[:3] == ["local/door/weak-v0", "AdroitHandDoor-v1", "100"] and "20,000" in lines[0]
+
+
+def test_demos_stats_match_an_independent_count(data_root, capsys, tmp_path):
+    demos.main(["stats", "local/hammer/weak-v0", "--plot", str(tmp_path / "h.png")])
+    row = capsys.readouterr().out.splitlines()[2].strip("| ").split(" | ")
+    returns, success = hdf5_returns(data_root / "local/hammer/weak-v0/data/main_data.hdf5")
+    assert row[:4] == ["local/hammer/weak-v0", "AdroitHandHammer-v1", "100", "20,000"]
+    assert [float(x) for x in row[4:8]] == pytest.approx(
+        [returns.mean(), returns.std(), returns.max(), returns.min()], abs=0.05)
+    assert row[8] == f"{success.mean():.0%}"
+    assert float(row[9]) == pytest.approx(100 * (returns.mean() + 274.856578) / (12794.134825 + 274.856578), abs=0.05)
+    assert (tmp_path / "h.png").stat().st_size > 1000
+
+
+def test_demos_subsample_is_seeded_and_loads_in_td3fg(data_root):
+    for out, seed in (("local/door/a-v0", 3), ("local/door/b-v0", 3), ("local/door/c-v0", 4)):
+        demos.main(["subsample", "local/door/weak-v0", "--episodes", "7", "--seed", str(seed), "--out", out])
+    r = {k: hdf5_returns(data_root / f"local/door/{k}-v0/data/main_data.hdf5")[0] for k in "abc"}
+    assert len(r["a"]) == 7
+    np.testing.assert_array_equal(r["a"], r["b"])
+    assert not np.array_equal(r["a"], r["c"])
+    demo = td3fg.load_demos("local/door/a-v0", 7, 0, td3fg.make_env(DOOR))
+    np.testing.assert_allclose(np.sort(demo["returns"]), np.sort(r["a"]), rtol=1e-6)
+    all_returns = hdf5_returns(data_root / "local/door/weak-v0/data/main_data.hdf5")[0]
+    assert np.isin(np.round(r["a"], 3), np.round(all_returns, 3)).all()
+    assert demo["ref_scores"] == pytest.approx((-56.512833, 2880.5693087298737))
+
+
+def test_demos_download_offline_says_so_in_one_line(data_root, capsys, monkeypatch):
+    def no_network(*args, **kwargs):
+        raise socket.gaierror("Name or service not known")
+
+    monkeypatch.setattr(demos.socket, "getaddrinfo", no_network)
+    err = demos_error(capsys, "download", "D4RL/door/human-v2", "--out", "local/door/human-v0")
+    assert "cannot reach the Minari hub" in err and "local/door/weak-v0" in err
+    assert not (data_root / "local/door/human-v0").exists()
+
+
+def test_demos_download_keeps_a_seeded_subsample(data_root, monkeypatch):
+    """The download path with the hub replaced by a local copy: what it keeps is the subsample."""
+    import minari
+
+    def fake_download(dataset_id):
+        shutil.copytree(data_root / "local/hammer/weak-v0", Path(os.environ["MINARI_DATASETS_PATH"]) / dataset_id)
+
+    monkeypatch.setattr(demos, "hub_reachable", lambda: True)
+    monkeypatch.setattr(minari, "download_dataset", fake_download)
+    demos.main(["download", "D4RL/hammer/human-v2", "--episodes", "5", "--seed", "2", "--out", "local/hammer/h5-v0"])
+    demos.main(["subsample", "local/hammer/weak-v0", "--episodes", "5", "--seed", "2", "--out", "local/hammer/s5-v0"])
+    read = lambda k: hdf5_returns(data_root / f"local/hammer/{k}-v0/data/main_data.hdf5")[0]
+    np.testing.assert_array_equal(read("h5"), read("s5"))
+
+
+def test_demos_collect_writes_episodes_that_match_a_rerollout(data_root, tmp_path):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "300", "--eval-every", "300")
+    ckpt = str(run_dir / "checkpoint.pt")
+    demos.main(["collect", "--checkpoint", ckpt, "--episodes", "2", "--noise", "0.3", "--seed", "5",
+                "--out", "local/door/collected-v0"])
+    dataset = td3fg.open_dataset("local/door/collected-v0")
+    episodes = list(dataset.iterate_episodes())
+    assert len(episodes) == 2 and all(len(e.rewards) == 200 for e in episodes)
+    assert dataset.storage.metadata["ref_min_score"] == pytest.approx(-56.512833)
+    actor, env = demos.load_actor(ckpt, None)
+    assert isinstance(env, td3fg.D4RLRewardCorrection)  # collected with the corrected reward
+    rng = np.random.default_rng(5)
+    again = [demos.rollout(actor, env, 5 + i, 0.3, rng) for i in range(2)]
+    for e, b in zip(episodes, again):
+        assert float(np.sum(e.rewards)) == pytest.approx(sum(b.rewards), rel=1e-9)
+        assert len(e.infos["success"]) == 200
+    td3fg.load_demos("local/door/collected-v0", 2, 0, td3fg.make_env(DOOR))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["stats", "local/none/here-v0"], "dataset 'local/none/here-v0' not found under"),
+    (["subsample", "local/none/here-v0", "--out", "local/x/y-v0"], "not found under"),
+    (["subsample", "local/door/weak-v0", "--out", "local/door/weak-v0"], "already exists"),
+    (["subsample", "local/door/weak-v0", "--episodes", "101", "--out", "local/x/y-v0"], "more than the 100"),
+    (["subsample", "local/door/weak-v0", "--episodes", "0", "--out", "local/x/y-v0"], "must be positive"),
+    (["collect", "--checkpoint", "nowhere/checkpoint.pt", "--out", "local/x/y-v0"], "not a td3fg.py checkpoint"),
+])
+def test_demos_bad_input_leaves_nothing_behind(data_root, capsys, argv, message):
+    before = sorted(p.relative_to(data_root) for p in data_root.rglob("*"))
+    assert message in demos_error(capsys, *argv)
+    assert sorted(p.relative_to(data_root) for p in data_root.rglob("*")) == before
+
+
+def test_demos_collect_refuses_a_checkpoint_of_another_env(data_root, tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "200", "--eval-every", "200")
+    err = demos_error(capsys, "collect", "--checkpoint", str(run_dir / "checkpoint.pt"), "--env-id", HAMMER,
+                      "--out", "local/x/y-v0")
+    assert "trained on AdroitHandDoor-v1, not AdroitHandHammer-v1" in err
+    assert not (data_root / "local/x").exists()
