@@ -60,30 +60,48 @@ class UserError(Exception):
 # ---------------------------------------------------------------------------------------------------------
 # Arguments
 # ---------------------------------------------------------------------------------------------------------
+ALGOS = ("td3fg", "td3", "bc", "bc-finetune", "ddpgfd", "sacfd")
+# Flags that belong to one family of methods; giving one to another method is an error, not a no-op.
+TD3FG_ONLY = ("t1", "t2", "generator_bias", "explore_floor", "q_norm", "bc_floor", "q_filter", "demo_replay",
+              "bc_loss", "generator_noise", "ou_noise", "schedule")
+DDPGFD_ONLY = ("n_step", "lambda_n", "l2", "lambda_actor", "per_alpha", "per_beta", "per_eps", "per_eps_demo")
+TD3_FAMILY_ONLY = ("policy_noise", "noise_clip", "policy_delay")  # TD3's target smoothing and delay
+WITH_GAUSSIAN_OR_OU = ("td3", "bc-finetune", "ddpgfd")  # methods that explore with --exploration-noise
+# Flags that may differ when a run is resumed: the budget and logging, nothing that changes the method.
+RESUMABLE = ("total_timesteps", "eval_every", "eval_episodes", "log_every", "save_model", "torch_threads",
+             "device", "resume", "force", "run_name", "runs_dir")
+
+
 def make_parser():
     p = argparse.ArgumentParser(
-        description="TD3fG: TD3 learning from a generator (behaviour cloning on limited demonstrations).",
+        description="TD3fG: TD3 learning from a generator (behaviour cloning on limited demonstrations), "
+                    "and the paper's baselines and ablations as flags.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add = p.add_argument
     # experiment
+    add("--algo", choices=ALGOS, default="td3fg",
+        help="td3fg; baselines: td3 (no demos), bc (the generator alone), bc-finetune, ddpgfd, sacfd")
     add("--env-id", default="AdroitHandHammer-v1", help="gymnasium environment id")
     add("--seed", type=int, default=0, help="seed of torch, numpy, the env and the demo subsample")
-    add("--total-timesteps", type=int, default=1_000_000,
-        help="env steps to train; also Tmax of the schedules (the paper gives no budget)")
-    add("--run-name", default=None, help="folder name under --runs-dir (default: env__seed__time)")
+    add("--total-timesteps", type=int, default=1_000_000, help="env steps to train (the paper gives no budget)")
+    add("--t-max", type=int, default=None,
+        help="Tmax of the schedules (default: --total-timesteps); kept when a resumed run gets a new budget")
+    add("--run-name", default=None, help="folder name under --runs-dir (default: env__algo__seed__time)")
     add("--runs-dir", default="runs", help="where run folders are written")
     add("--resume", default=None, metavar="RUN_DIR",
         help="continue the run saved in RUN_DIR (its args.json and checkpoint.pt) at its saved step")
+    add("--force", action="store_true", help="with --resume: accept flags that differ from the saved ones")
     add("--torch-threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     add("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     # demonstrations and the generator
-    add("--dataset", default=None, help="Minari dataset id (default: the shipped one for --env-id)")
+    add("--dataset", default=None,
+        help="Minari dataset id (default: the shipped one for --env-id; 'none': no demos, for td3/ddpgfd/sacfd)")
     add("--num-demos", type=int, default=100, help="demo episodes used, subsampled by --seed if there are more")
     add("--bc-steps", type=int, default=20_000, help="gradient steps of the generator's behaviour cloning")
     add("--bc-lr", type=float, default=1e-3, help="Adam learning rate of the generator")
     add("--bc-batch-size", type=int, default=256, help="batch size of the generator's behaviour cloning")
-    # TD3
+    # TD3 (and the networks of every method)
     add("--hidden-sizes", type=int, nargs="+", default=[256, 256],
         help="hidden layer widths of actor, critics and generator")
     add("--learning-starts", type=int, default=10_000, help="env steps before the first update")
@@ -91,11 +109,14 @@ def make_parser():
     add("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity")
     add("--gamma", type=float, default=0.99, help="discount factor")
     add("--tau", type=float, default=0.005, help="target network soft-update rate")
-    add("--policy-noise", type=float, default=0.2, help="std of the target policy smoothing noise")
-    add("--noise-clip", type=float, default=0.5, help="clip of the target policy smoothing noise")
-    add("--policy-delay", type=int, default=2, help="critic updates per actor and target update")
+    add("--policy-noise", type=float, default=0.2, help="std of TD3's target policy smoothing noise")
+    add("--noise-clip", type=float, default=0.5, help="clip of TD3's target policy smoothing noise")
+    add("--policy-delay", type=int, default=2, help="TD3's critic updates per actor and target update")
     add("--actor-lr", type=float, default=3e-4, help="Adam learning rate of the actor")
-    add("--critic-lr", type=float, default=3e-4, help="Adam learning rate of the critics")
+    add("--critic-lr", type=float, default=3e-4, help="Adam learning rate of the critics (and SAC's alpha)")
+    add("--exploration-noise", choices=["gaussian", "ou"], default="gaussian",
+        help="td3, bc-finetune, ddpgfd: N(0, --gaussian-std) as in Fujimoto's TD3, or the OU process below")
+    add("--gaussian-std", type=float, default=0.1, help="std of the Gaussian exploration noise")
     # TD3fG: exploration noise, Eq. (5) and (7)
     add("--ou-theta", type=float, default=0.15, help="OU mean-reversion rate (zeta in Eq. 5)")
     add("--ou-sigma", type=float, default=0.2, help="OU diffusion scale (sigma in Eq. 5)")
@@ -110,6 +131,27 @@ def make_parser():
     add("--q-norm", action=argparse.BooleanOptionalAction, default=True,
         help="divide the Q term of Eq. (9) by the batch's detached mean |Q| (--no-q-norm: Eq. (9) as written)")
     add("--bc-floor", type=float, default=0.0, help="lower bound on the BC weight eps(t); delta = 1 - eps")
+    # TD3fG ablations, Section VII
+    add("--q-filter", action="store_true", help="BC term only where Q1(s, G(s)) > Q1(s, pi(s)), Eq. (13)")
+    add("--demo-replay", type=int, default=0, metavar="N",
+        help="keep N demo transitions in the replay buffer for ever (the paper: 10000)")
+    add("--bc-loss", action=argparse.BooleanOptionalAction, default=True,
+        help="the BC term of Eq. (9) (--no-bc-loss: eps = 0, delta = 1)")
+    add("--generator-noise", action=argparse.BooleanOptionalAction, default=True,
+        help="the generator bias beta*G(s) of Eq. (7)")
+    add("--ou-noise", action=argparse.BooleanOptionalAction, default=True, help="the OU term alpha*n_OU of Eq. (7)")
+    add("--schedule", choices=["linear", "constant"], default="linear",
+        help="linear: the paper's decays; constant: alpha, beta, eps stay at their t = 0 values")
+    # DDPGfD (Vecerik et al. 2017) and SACfD
+    add("--pretrain-steps", type=int, default=10_000, help="ddpgfd, sacfd: updates on the demos before interaction")
+    add("--n-step", type=int, default=10, help="ddpgfd: length of the n-step return")
+    add("--lambda-n", type=float, default=1.0, help="ddpgfd: weight of the n-step critic loss")
+    add("--l2", type=float, default=1e-5, help="ddpgfd: L2 regularisation (Adam weight decay) of actor and critic")
+    add("--lambda-actor", type=float, default=1.0, help="ddpgfd: weight of |grad_a Q|^2 in the priorities")
+    add("--per-alpha", type=float, default=0.3, help="ddpgfd: priority exponent")
+    add("--per-beta", type=float, default=1.0, help="ddpgfd: importance-sampling exponent")
+    add("--per-eps", type=float, default=1e-6, help="ddpgfd: priority constant of every transition")
+    add("--per-eps-demo", type=float, default=1.0, help="ddpgfd: extra priority constant of demo transitions")
     # the environment
     add("--reward-correction", action=argparse.BooleanOptionalAction, default=True,
         help="give Adroit Hammer/Door the D4RL reward (gymnasium-robotics <= 1.4.2 flips a sign)")
@@ -122,21 +164,55 @@ def make_parser():
     return p
 
 
-def check_args(args):
-    """Values argparse cannot check alone."""
+def check_args(args, given):
+    """Values argparse cannot check alone; `given` holds the flags the user set (those not at their default).
+    Fills in the derived defaults (t_max, t1, t2) so that args.json records the values the run used."""
     if args.total_timesteps <= 0:
         raise UserError(f"--total-timesteps must be positive, got {args.total_timesteps}")
     if args.num_demos <= 0:
         raise UserError(f"--num-demos must be positive, got {args.num_demos}")
+    args.t_max = args.t_max or args.total_timesteps
+    if args.t_max <= 0:
+        raise UserError(f"--t-max must be positive, got {args.t_max}")
     for name in ("t1", "t2"):
         value = getattr(args, name)
-        if value is not None and not 0 < value <= args.total_timesteps:
-            raise UserError(f"--{name} must lie in (0, --total-timesteps={args.total_timesteps}], got {value}")
+        if value is not None and not 0 < value <= args.t_max:
+            raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
+        setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
     for name in ("bc_floor", "explore_floor"):
         if not 0.0 <= getattr(args, name) <= 1.0:
-            raise UserError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(args, name)}")
+            raise UserError(f"--{flag(name)} must lie in [0, 1], got {getattr(args, name)}")
     if args.eval_every <= 0 or args.eval_episodes <= 0:
         raise UserError("--eval-every and --eval-episodes must be positive")
+    if args.demo_replay < 0:
+        raise UserError(f"--demo-replay must be 0 or more, got {args.demo_replay}")
+    if args.n_step < 1:
+        raise UserError(f"--n-step must be at least 1, got {args.n_step}")
+    # a flag of one method given to another is a mistake worth saying
+    misplaced = [k for k in given if (k in TD3FG_ONLY and args.algo != "td3fg")
+                 or (k in DDPGFD_ONLY and args.algo != "ddpgfd")
+                 or (k in TD3_FAMILY_ONLY and args.algo in ("ddpgfd", "sacfd", "bc"))
+                 or (k in ("exploration_noise", "gaussian_std") and args.algo not in WITH_GAUSSIAN_OR_OU)
+                 or (k == "pretrain_steps" and args.algo not in ("ddpgfd", "sacfd"))]
+    if misplaced:
+        raise UserError(f"--algo {args.algo} does not use " + ", ".join(f"--{flag(k)}" for k in misplaced))
+    if args.dataset == "none" and args.algo in ("td3fg", "bc", "bc-finetune"):
+        raise UserError(f"--algo {args.algo} needs demonstrations; drop --dataset none")
+    if args.algo == "td3" and "dataset" in given and args.dataset != "none":
+        raise UserError("--algo td3 uses no demonstrations; drop --dataset")
+    if args.eval_every > args.total_timesteps:
+        print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
+              f"{args.total_timesteps} steps; evaluating at the end only", file=sys.stderr)
+
+
+def flag(name):
+    return name.replace("_", "-")
+
+
+def given_flags(parser, args):
+    """The flags whose value differs from the parser's default."""
+    defaults = vars(parser.parse_args([]))
+    return {k for k, v in vars(args).items() if v != defaults[k]}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -259,7 +335,7 @@ def load_demos(dataset_id, num_demos, seed, env):
         raise UserError(f"--num-demos {num_demos} is more than the {dataset.total_episodes} episodes "
                         f"of {dataset_id!r}")
     episode_ids = subsample_episodes(dataset.episode_indices, num_demos, seed)
-    parts = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminations")}
+    parts = {k: [] for k in ReplayBuffer.FIELDS}
     returns = []
     for episode in dataset.iterate_episodes(episode_ids):
         parts["obs"].append(episode.observations[:-1])
@@ -267,6 +343,8 @@ def load_demos(dataset_id, num_demos, seed, env):
         parts["actions"].append(episode.actions)
         parts["rewards"].append(episode.rewards)
         parts["terminations"].append(episode.terminations)
+        parts["ends"].append(episode.terminations | episode.truncations)
+        parts["ends"][-1][-1] = True  # an episode cut short by the recorder still ends here
         returns.append(float(episode.rewards.sum()))
     demos = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
     metadata = dataset.storage.metadata
@@ -306,6 +384,35 @@ class Actor(nn.Module):
         return torch.tanh(self.net(obs)) * self.action_scale + self.action_bias
 
 
+class GaussianActor(nn.Module):
+    """SAC's squashed Gaussian policy (as CleanRL's sac_continuous_action); forward() is its deterministic
+    action tanh(mean), the one evaluated."""
+
+    LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+    def __init__(self, obs_dim, act_dim, hidden_sizes, low, high):
+        super().__init__()
+        self.trunk = nn.Sequential(mlp([obs_dim, *hidden_sizes]), nn.ReLU())
+        self.mean = nn.Linear(hidden_sizes[-1], act_dim)
+        self.log_std = nn.Linear(hidden_sizes[-1], act_dim)
+        self.register_buffer("action_scale", torch.as_tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
+
+    def forward(self, obs):
+        return torch.tanh(self.mean(self.trunk(obs))) * self.action_scale + self.action_bias
+
+    def sample(self, obs):
+        """A reparameterised action and its log-probability under the squashed Gaussian."""
+        h = self.trunk(obs)
+        mean, log_std = self.mean(h), torch.tanh(self.log_std(h))
+        log_std = self.LOG_STD_MIN + 0.5 * (self.LOG_STD_MAX - self.LOG_STD_MIN) * (log_std + 1)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        x = normal.rsample()
+        y = torch.tanh(x)
+        log_prob = normal.log_prob(x) - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
+        return y * self.action_scale + self.action_bias, log_prob.sum(-1)
+
+
 class TwinCritic(nn.Module):
     """TD3's two critics Q1, Q2 as one network with stacked weights: each layer is one batched matmul
     (torch.baddbmm) for both, instead of two small ones. Initialised like nn.Linear, critic by critic."""
@@ -338,50 +445,86 @@ def soft_update(target, online, tau):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Replay buffer: preallocated tensors, so a batch is one indexing op, with no numpy-to-torch copy
+# Replay buffer: preallocated tensors, so a batch is one indexing op, with no numpy-to-torch copy. Demo
+# transitions given as `fixed` stay in the first slots for ever; new data wraps around behind them.
 # ---------------------------------------------------------------------------------------------------------
 class ReplayBuffer:
-    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations", "ends")
 
-    def __init__(self, capacity, obs_dim, act_dim, device):
-        shapes = {"obs": (obs_dim,), "actions": (act_dim,), "rewards": (), "next_obs": (obs_dim,),
-                  "terminations": ()}
-        self.data = {k: torch.zeros((capacity, *shapes[k]), dtype=torch.float32, device=device)
+    def __init__(self, capacity, obs_dim, act_dim, device, fixed=None, prioritized=False):
+        num_fixed = 0 if fixed is None else len(fixed["obs"])
+        if num_fixed >= capacity:
+            raise UserError(f"--buffer-size {capacity} leaves no room beside {num_fixed} demo transitions")
+        shapes = {"obs": (obs_dim,), "actions": (act_dim,), "next_obs": (obs_dim,)}
+        self.data = {k: torch.zeros((capacity, *shapes.get(k, ())), dtype=torch.float32, device=device)
                      for k in self.FIELDS}
-        self.capacity, self.pos, self.size = capacity, 0, 0
+        self.capacity, self.num_fixed, self.pos, self.size = capacity, num_fixed, num_fixed, num_fixed
+        for k in self.FIELDS if num_fixed else ():
+            self.data[k][:num_fixed] = torch.as_tensor(fixed[k], dtype=torch.float32)
+        # prioritized replay (DDPGfD): new transitions enter with the largest priority seen so far
+        self.priorities = torch.ones(capacity, device=device) if prioritized else None
 
-    def add(self, obs, action, reward, next_obs, terminated):
+    def add(self, obs, action, reward, next_obs, terminated, truncated):
         # `next_obs` is the real final observation when the episode ended; `terminated` (not truncated)
-        # is what stops bootstrapping: a time limit is not a property of the MDP.
-        for key, value in zip(self.FIELDS, (obs, action, reward, next_obs, terminated)):
+        # is what stops bootstrapping: a time limit is not a property of the MDP. `ends` marks both.
+        row = (obs, action, reward, next_obs, terminated, terminated or truncated)
+        for key, value in zip(self.FIELDS, row):
             self.data[key][self.pos] = torch.as_tensor(value, dtype=torch.float32)
-        self.pos = (self.pos + 1) % self.capacity
+        if self.priorities is not None:
+            self.priorities[self.pos] = self.priorities[: self.size].max() if self.size else 1.0
+        self.pos = self.pos + 1 if self.pos + 1 < self.capacity else self.num_fixed
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, batch_size, generator):
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=generator.device)
-        return self.get(idx)
+    def sample(self, batch_size, generator, per_alpha=0.0, per_beta=0.0):
+        """Indices, the batch, and importance-sampling weights (all 1 without priorities). Prioritized
+        sampling draws from all stored priorities with torch.multinomial: O(size) per batch, simple and
+        exact; a sum tree would be O(log size)."""
+        if self.priorities is None:
+            idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=generator.device)
+            return idx, self.get(idx), None
+        probs = self.priorities[: self.size].pow(per_alpha)
+        probs = probs / probs.sum()
+        idx = torch.multinomial(probs, batch_size, replacement=True, generator=generator)
+        weights = (self.size * probs[idx]).pow(-per_beta)
+        return idx, self.get(idx), weights / weights.max()
 
     def get(self, idx):
         return {k: v[idx] for k, v in self.data.items()}
 
+    def following(self, idx):
+        """The slot of the transition stored after each index (agent data wraps behind the demos)."""
+        nxt = idx + 1
+        return torch.where(nxt == self.capacity, torch.full_like(nxt, self.num_fixed), nxt)
+
+    def newest(self):
+        """The slot of the last transition added by the agent (-1 when there is none)."""
+        if self.size == self.num_fixed:
+            return -1
+        return self.pos - 1 if self.pos > self.num_fixed else self.capacity - 1
+
     def state_dict(self):
-        return {"data": {k: v[: self.size].clone() for k, v in self.data.items()},
-                "pos": self.pos, "size": self.size}
+        state = {"data": {k: v[: self.size].clone() for k, v in self.data.items()},
+                 "pos": self.pos, "size": self.size, "num_fixed": self.num_fixed}
+        if self.priorities is not None:
+            state["priorities"] = self.priorities[: self.size].clone()
+        return state
 
     def load_state_dict(self, state):
-        self.pos, self.size = state["pos"], state["size"]
+        self.pos, self.size, self.num_fixed = state["pos"], state["size"], state["num_fixed"]
         for k, v in state["data"].items():
             self.data[k][: self.size] = v
+        if self.priorities is not None:
+            self.priorities[: self.size] = state["priorities"]
 
 
 # ---------------------------------------------------------------------------------------------------------
 # TD3fG part 1: the generator, behaviour cloning on the demonstrations, Eq. (4)
 # ---------------------------------------------------------------------------------------------------------
-def bc_loss(pred, target):
+def bc_loss(pred, target, mask=None):
     """Squared distance ||target - pred||^2, summed over action dims and averaged over the batch: the
-    reduction of Eq. (4) and of L^G in Eq. (8)."""
-    return (target - pred).pow(2).sum(-1).mean()
+    reduction of Eq. (4) and of L^G in Eq. (8). A 0/1 `mask` keeps only some states (Eq. 13)."""
+    dist = (target - pred).pow(2).sum(-1)
+    return (dist if mask is None else dist * mask).mean()
 
 
 def train_generator(generator, obs, actions, steps, batch_size, lr, rng):
@@ -422,6 +565,21 @@ def schedule(t, t_max, t1, t2, explore_floor=0.0, bc_floor=0.0):
     return Weights(alpha=alpha, beta=beta, eps=eps, delta=1.0 - eps)
 
 
+def td3fg_weights(t, args):
+    """The schedule with the ablation switches of Section VII applied: --schedule constant holds the t = 0
+    weights (so delta stays 0), --no-bc-loss drops the BC term (eps = 0, delta = 1), --no-generator-noise
+    and --no-ou-noise drop a term of Eq. (7)."""
+    w = schedule(0 if args.schedule == "constant" else t, args.t_max, args.t1, args.t2, args.explore_floor,
+                 args.bc_floor)
+    if not args.bc_loss:
+        w.eps, w.delta = 0.0, 1.0
+    if not args.generator_noise:
+        w.beta = 0.0
+    if not args.ou_noise:
+        w.alpha = 0.0
+    return w
+
+
 def ou_reset(act_dim, mu):
     return np.full(act_dim, mu, dtype=np.float64)
 
@@ -459,17 +617,80 @@ def critic_loss(batch, actor_target, critic, critic_target, args):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# TD3fG part 3: the scheduled actor loss, Eq. (9)
+# Baselines' critics: DDPGfD (1-step + n-step returns, prioritized replay) and SAC (entropy-regularised)
 # ---------------------------------------------------------------------------------------------------------
-def td3fg_actor_loss(pi_action, generator_action, q1, eps, delta, q_norm):
+def n_step_returns(rb, idx, n, gamma):
+    """For each sampled index i: R = sum_{k<m} gamma^k r_{i+k}, where m <= n stops at the end of the episode
+    or at the newest transition, and the state, discount gam^m and termination flag to bootstrap from."""
+    newest = rb.newest()
+    ret = torch.zeros(len(idx), device=idx.device)
+    discount = torch.ones(len(idx), device=idx.device)
+    active = torch.ones(len(idx), dtype=torch.bool, device=idx.device)
+    cur, last = idx.clone(), idx.clone()
+    for _ in range(n):
+        ret = ret + torch.where(active, discount * rb.data["rewards"][cur], 0.0)
+        last = torch.where(active, cur, last)
+        discount = torch.where(active, discount * gamma, discount)
+        active = active & (rb.data["ends"][cur] == 0) & (cur != newest)
+        cur = rb.following(cur)
+    return {"returns": ret, "next_obs": rb.data["next_obs"][last], "discount": discount,
+            "terminations": rb.data["terminations"][last]}
+
+
+def ddpgfd_critic_loss(batch, nstep, actor_target, critic, critic_target, gamma, lambda_n, weights):
+    """DDPGfD's critic loss: L1 + lambda_n * Ln, each the importance-weighted squared error against a 1-step
+    and an n-step target of DDPG's single critic (no target smoothing). Returns (loss, 1-step TD errors)."""
+    with torch.no_grad():
+        q_next = critic_target(batch["next_obs"], actor_target(batch["next_obs"]))[0]
+        y1 = batch["rewards"] + gamma * (1.0 - batch["terminations"]) * q_next
+        q_n = critic_target(nstep["next_obs"], actor_target(nstep["next_obs"]))[0]
+        yn = nstep["returns"] + nstep["discount"] * (1.0 - nstep["terminations"]) * q_n
+    q = critic(batch["obs"], batch["actions"])[0]
+    loss = (weights * ((q - y1).pow(2) + lambda_n * (q - yn).pow(2))).mean()
+    return loss, (q - y1).detach()
+
+
+def ddpgfd_priorities(td_error, action_grad, is_demo, lambda_actor, eps, eps_demo):
+    """p_i = delta_i^2 + lambda_3 * |grad_a Q(s_i, a)|^2 + eps + eps_D * [i is a demo] (Vecerik et al.)."""
+    return td_error.pow(2) + lambda_actor * action_grad.pow(2).sum(-1) + eps + eps_demo * is_demo
+
+
+def sac_target(reward, next_q, next_log_prob, terminated, gamma, alpha):
+    """y = r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s')."""
+    return reward + gamma * (1.0 - terminated) * (next_q.min(dim=0).values - alpha * next_log_prob)
+
+
+def sac_critic_loss(batch, actor, critic, critic_target, alpha, gamma):
+    with torch.no_grad():
+        next_action, next_log_prob = actor.sample(batch["next_obs"])
+        y = sac_target(batch["rewards"], critic_target(batch["next_obs"], next_action), next_log_prob,
+                       batch["terminations"], gamma, alpha)
+    q = critic(batch["obs"], batch["actions"])
+    return (q - y).pow(2).mean(dim=1).sum()
+
+
+def sac_alpha_loss(log_alpha, log_prob, target_entropy):
+    """Automatic entropy tuning: alpha rises while the policy's entropy is below the target."""
+    return -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# TD3fG part 3: the scheduled actor loss, Eq. (9), and the Q-filter of Eq. (13)
+# ---------------------------------------------------------------------------------------------------------
+def td3fg_actor_loss(pi_action, generator_action, q1, eps, delta, q_norm, mask=None):
     """Eq. (9): L = eps * mean ||G(s) - pi(s)||^2 - delta * mean Q1(s, pi(s)), on replay states.
     With q_norm the Q term is divided by the batch's mean |Q1| (detached, as in TD3+BC), so that the two
     terms have the same order whatever the scale of the returns. Returns (loss, BC term)."""
-    bc = bc_loss(pi_action, generator_action)  # L^G, Eq. (8)
+    bc = bc_loss(pi_action, generator_action, mask)  # L^G, Eq. (8), or Eq. (13) with a Q-filter mask
     q = q1.mean()
     if q_norm:
         q = q / q1.abs().mean().detach().clamp_min(1e-8)
     return eps * bc - delta * q, bc
+
+
+def q_filter_mask(q1_generator, q1_policy):
+    """Eq. (13): the BC term counts where the critic prefers the generator's action to the policy's."""
+    return (q1_generator > q1_policy).float()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -530,129 +751,261 @@ def save_checkpoint(path, state):
     os.replace(tmp, path)  # atomic: a kill during the write leaves the previous checkpoint intact
 
 
-def resume_args(parser, argv, run_dir):
-    """The saved args of RUN_DIR; a flag given now that differs from them is refused."""
+def resume_args(parser, args, run_dir):
+    """The saved args of RUN_DIR. A flag given now that differs from them is refused, unless it only sets
+    the budget or logging (RESUMABLE) or --force is given."""
     path = Path(run_dir) / "args.json"
     if not (Path(run_dir) / "checkpoint.pt").is_file() or not path.is_file():
         raise UserError(f"--resume {run_dir}: no checkpoint.pt and args.json there (was --save-model on?)")
-    saved = json.loads(path.read_text())["args"]
-    given = parser.parse_args(argv)
-    defaults = parser.parse_args([])
-    changed = [k for k, v in vars(given).items()
-               if k not in ("resume", "run_name", "runs_dir") and v != getattr(defaults, k) and v != saved.get(k)]
-    if changed:
+    try:
+        saved = json.loads(path.read_text())["args"]
+    except (ValueError, KeyError) as e:
+        raise UserError(f"--resume {run_dir}: args.json cannot be read ({type(e).__name__})") from None
+    given = given_flags(parser, args)
+    changed = sorted(k for k in given if k not in RESUMABLE and args_differ(getattr(args, k), saved.get(k)))
+    if changed and not args.force:
         raise UserError(f"--resume {run_dir}: flags differ from its args.json: "
-                        + ", ".join(f"--{k.replace('_', '-')} {getattr(given, k)} (saved {saved[k]})"
-                                    for k in changed))
-    args = argparse.Namespace(**{**vars(defaults), **saved})
-    args.resume = str(run_dir)
-    return args
+                        + ", ".join(f"--{flag(k)} {getattr(args, k)} (saved {saved.get(k)})" for k in changed)
+                        + "; add --force to resume with them anyway")
+    merged = {**vars(parser.parse_args([])), **saved, **{k: getattr(args, k) for k in given}}
+    return argparse.Namespace(**merged)
+
+
+def args_differ(a, b):
+    return a != b and not (isinstance(a, list) and list(a) == list(b or []))
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Training
+# Training: one loop for every method; the differences are the marked branches
 # ---------------------------------------------------------------------------------------------------------
 def train(args):
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
     device = torch.device(args.device)
-    t_max = args.total_timesteps
-    t1 = args.t1 or t_max // 2  # T1 = T2 = 0.5 * Tmax, Section IV-B
-    t2 = args.t2 or t_max // 2
+    algo = args.algo
+    uses_generator = algo in ("td3fg", "bc", "bc-finetune")
 
     env = make_env(args.env_id, args.reward_correction)
     eval_env = make_env(args.env_id, args.reward_correction)
-    if isinstance(env, D4RLRewardCorrection):
-        print("reward: D4RL correction on (the installed env adds +0.1*||palm - object||; subtracting 0.2x)")
     if not isinstance(env.action_space, gym.spaces.Box):
         raise UserError(f"{args.env_id} has no continuous (Box) action space")
+    if isinstance(env, D4RLRewardCorrection):
+        print("reward: D4RL correction on (the installed env adds +0.1*||palm - object||; subtracting 0.2x)")
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    dataset_id = args.dataset or DEFAULT_DATASETS.get(args.env_id)
-    if dataset_id is None:
-        raise UserError(f"no shipped dataset for {args.env_id}; give one with --dataset")
-    demos = load_demos(dataset_id, args.num_demos, args.seed, env)
+    demos, ref_scores = None, (None, None)
+    if algo != "td3" and args.dataset != "none":
+        dataset_id = args.dataset or DEFAULT_DATASETS.get(args.env_id)
+        if dataset_id is None:
+            raise UserError(f"no shipped dataset for {args.env_id}; give one with --dataset (or --dataset none)")
+        demos = load_demos(dataset_id, args.num_demos, args.seed, env)
+        ref_scores = demos["ref_scores"]
+        if args.demo_replay > len(demos["obs"]):
+            raise UserError(f"--demo-replay {args.demo_replay} is more than the {len(demos['obs'])} demo "
+                            f"transitions of {args.num_demos} episodes")
 
+    # the checkpoint is read before anything is written, so that a bad one leaves the run folder as it was
+    ckpt = None
     if args.resume:
         run_dir = Path(args.resume)
+        try:
+            ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
+            ckpt["step"]  # a file that loads but is not a td3fg.py checkpoint fails here
+        except Exception as e:
+            raise UserError(f"--resume {run_dir}: checkpoint.pt cannot be read ({type(e).__name__}); "
+                            f"it may be truncated: start the run again") from None
+        if ckpt["step"] >= args.total_timesteps:
+            print(f"{run_dir} has already run {ckpt['step']} of --total-timesteps {args.total_timesteps} steps")
+            return run_dir
     else:
-        run_dir = Path(args.runs_dir) / (args.run_name or f"{args.env_id}__{args.seed}__{int(time.time())}")
-        if (run_dir / "checkpoint.pt").exists():
+        run_dir = Path(args.runs_dir) / (args.run_name or f"{args.env_id}__{algo}__{args.seed}__{int(time.time())}")
+        if (run_dir / "checkpoint.pt").exists() or (run_dir / "eval.csv").exists():
             raise UserError(f"{run_dir} already holds a run; continue it with --resume {run_dir}")
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "args.json").write_text(json.dumps({"args": vars(args), "versions": versions()}, indent=2))
+    (run_dir / "args.json").write_text(json.dumps({"args": vars(args), "versions": versions()}, indent=2))
 
     torch.manual_seed(args.seed)
-    np_rng = np.random.default_rng(args.seed)  # OU noise
+    np_rng = np.random.default_rng(args.seed)  # exploration noise
     sample_rng = torch.Generator(device=device).manual_seed(args.seed)  # replay and BC batches
+    env.action_space.seed(args.seed)  # random warm-up actions
     as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)
 
-    actor = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
-    actor_target = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
-    actor_target.load_state_dict(actor.state_dict())
-    critic = TwinCritic(obs_dim, act_dim, args.hidden_sizes).to(device)
-    critic_target = TwinCritic(obs_dim, act_dim, args.hidden_sizes).to(device)
-    critic_target.load_state_dict(critic.state_dict())
-    generator = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=True)
-    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
+    # networks: SACfD's actor is stochastic, DDPGfD has one critic, TD3 and SAC two
+    ActorClass = GaussianActor if algo == "sacfd" else Actor
+    actor = ActorClass(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
+    actor_target = ActorClass(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
+    num_critics = 1 if algo == "ddpgfd" else 2
+    critic = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
+    critic_target = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
+    generator = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device) if uses_generator else None
+    weight_decay = args.l2 if algo == "ddpgfd" else 0.0
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, weight_decay=weight_decay, fused=True)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, weight_decay=weight_decay, fused=True)
+    log_alpha = torch.zeros(1, device=device, requires_grad=True)  # SAC's entropy temperature
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.critic_lr)
+    target_entropy = -float(act_dim)
+    nets = {"actor": actor, "actor_target": actor_target, "critic": critic, "critic_target": critic_target,
+            "actor_opt": actor_opt, "critic_opt": critic_opt, "alpha_opt": alpha_opt}
+    if generator is not None:
+        nets["generator"] = generator
+
+    # replay: DDPGfD and SACfD keep all demos for ever, the demo-replay ablation N of them
+    fixed = None
+    if demos is not None and algo in ("ddpgfd", "sacfd"):
+        fixed = {k: demos[k] for k in ReplayBuffer.FIELDS}
+    elif demos is not None and args.demo_replay > 0:
+        pick = np.sort(np.random.default_rng(args.seed).choice(len(demos["obs"]), args.demo_replay, replace=False))
+        fixed = {k: demos[k][pick] for k in ReplayBuffer.FIELDS}
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, fixed, prioritized=algo == "ddpgfd")
+
+    def learn(global_step, w):
+        """One gradient step of the method's critic and, on its schedule, of its actor."""
+        idx, batch, is_weights = rb.sample(args.batch_size, sample_rng, args.per_alpha, args.per_beta)
+        out = {}
+        # critic
+        if algo == "ddpgfd":
+            nstep = n_step_returns(rb, idx, args.n_step, args.gamma)
+            qf_loss, td_error = ddpgfd_critic_loss(batch, nstep, actor_target, critic, critic_target,
+                                                   args.gamma, args.lambda_n, is_weights)
+        elif algo == "sacfd":
+            qf_loss = sac_critic_loss(batch, actor, critic, critic_target, log_alpha.exp().detach(), args.gamma)
+        else:  # td3fg, td3, bc-finetune: TD3's critics
+            qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
+        critic_opt.zero_grad(set_to_none=True)
+        qf_loss.backward()
+        critic_opt.step()
+        out["qf_loss"] = qf_loss.detach()
+        if algo in ("td3fg", "td3", "bc-finetune") and global_step % args.policy_delay != 0:
+            return out  # TD3's delayed actor and target updates
+
+        # actor
+        critic.requires_grad_(False)  # the actor's gradient flows through Q; the critic's own is not needed
+        if algo == "sacfd":
+            action, log_prob = actor.sample(batch["obs"])
+            alpha = log_alpha.exp().detach()
+            actor_loss = (alpha * log_prob - critic(batch["obs"], action).min(dim=0).values).mean()
+        else:
+            pi = actor(batch["obs"])
+            q1 = critic(batch["obs"], pi, num_critics=1)[0]
+            if algo == "td3fg":
+                # TD3fG part 3: Eq. (9) on replay states, with the Q-filter of Eq. (13) as an ablation
+                with torch.no_grad():
+                    g = generator(batch["obs"])
+                    mask = q_filter_mask(critic(batch["obs"], g, num_critics=1)[0], q1) if args.q_filter else None
+                actor_loss, bc = td3fg_actor_loss(pi, g, q1, w.eps, w.delta, args.q_norm, mask)
+                out["bc_loss"] = bc.detach()
+            else:
+                actor_loss = -q1.mean()
+            if algo == "ddpgfd":
+                action_grad = torch.autograd.grad(q1.sum(), pi, retain_graph=True)[0]
+        actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_opt.step()
+        critic.requires_grad_(True)
+        out.update(actor_loss=actor_loss.detach())
+        if algo == "sacfd":
+            a_loss = sac_alpha_loss(log_alpha, log_prob, target_entropy)
+            alpha_opt.zero_grad(set_to_none=True)
+            a_loss.backward()
+            alpha_opt.step()
+            out.update(alpha=log_alpha.detach().exp()[0])
+        else:
+            soft_update(actor_target, actor, args.tau)
+        if algo == "ddpgfd":
+            rb.priorities[idx] = ddpgfd_priorities(td_error, action_grad, (idx < rb.num_fixed).float(),
+                                                   args.lambda_actor, args.per_eps, args.per_eps_demo)
+        soft_update(critic_target, critic, args.tau)
+        return out
 
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir))
     eval_rows = []
-    if args.resume:
-        try:
-            ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
-        except Exception as e:
-            raise UserError(f"--resume {run_dir}: checkpoint.pt cannot be read ({type(e).__name__}: {e})") from None
-        for module, key in ((actor, "actor"), (actor_target, "actor_target"), (critic, "critic"),
-                            (critic_target, "critic_target"), (generator, "generator"),
-                            (actor_opt, "actor_opt"), (critic_opt, "critic_opt"), (rb, "replay_buffer")):
+    if ckpt is not None:
+        for key, module in nets.items():
             module.load_state_dict(ckpt[key])
+        rb.load_state_dict(ckpt["replay_buffer"])
+        with torch.no_grad():
+            log_alpha.copy_(ckpt["log_alpha"])
         torch.set_rng_state(ckpt["torch_rng"])
         sample_rng.set_state(ckpt["sample_rng"])
         np_rng.bit_generator.state = ckpt["np_rng"]
-        start_step, bc_final_loss, generator_eval = ckpt["step"], ckpt["bc_final_loss"], ckpt["generator_eval"]
         env.reset(seed=args.seed)
         set_env_state(env, ckpt["env_state"])
-        obs, ou_noise, episode = ckpt["obs"], ckpt["ou_noise"], ckpt["episode"]
+        env.action_space.np_random.bit_generator.state = ckpt["action_space_rng"]
+        start_step, obs, noise, episode = ckpt["step"], ckpt["obs"], ckpt["noise"], ckpt["episode"]
         eval_rows = read_eval_csv(run_dir / "eval.csv", start_step)
+        writer = SummaryWriter(str(run_dir), purge_step=start_step)
         print(f"resumed {run_dir} at step {start_step}")
     else:
-        # TD3fG part 1: fit the generator on the demos before any interaction, then score it once.
-        start_time = time.time()
-        bc_final_loss = train_generator(generator, as_tensor(demos["obs"]), as_tensor(demos["actions"]),
-                                        args.bc_steps, args.bc_batch_size, args.bc_lr, sample_rng)
-        generator_eval = evaluate(generator, eval_env, args.eval_episodes, args.seed + 100, device)
-        print(f"generator: {len(demos['returns'])} demos (return {demos['returns'].mean():.1f}), "
-              f"BC loss {bc_final_loss:.4f} after {args.bc_steps} steps ({time.time() - start_time:.0f}s); "
-              f"eval return {generator_eval[0]:.1f} +- {generator_eval[1]:.1f}, success {generator_eval[2]:.0%}")
-        writer.add_scalar("generator/bc_loss", bc_final_loss, 0)
-        writer.add_scalar("generator/eval_return", generator_eval[0], 0)
-        writer.add_scalar("generator/eval_success", generator_eval[2], 0)
+        writer = SummaryWriter(str(run_dir))
+        if uses_generator:
+            # TD3fG part 1: fit the generator on the demos before any interaction, then score it once:
+            # the run's "BC" reference, and the whole of --algo bc.
+            start_time = time.time()
+            bc_final_loss = train_generator(generator, as_tensor(demos["obs"]), as_tensor(demos["actions"]),
+                                            args.bc_steps, args.bc_batch_size, args.bc_lr, sample_rng)
+            g_mean, g_std, g_success = evaluate(generator, eval_env, args.eval_episodes, args.seed + 100, device)
+            g_norm = normalized_score(g_mean, ref_scores)
+            print(f"generator: {len(demos['returns'])} demos (return {demos['returns'].mean():.1f}), "
+                  f"BC loss {bc_final_loss:.4f} after {args.bc_steps} steps ({time.time() - start_time:.0f}s); "
+                  f"eval return {g_mean:.1f} +- {g_std:.1f}, success {g_success:.0%}")
+            (run_dir / "generator.json").write_text(json.dumps(
+                {"bc_loss": bc_final_loss, "return_mean": g_mean, "return_std": g_std, "success": g_success,
+                 "normalized": g_norm, "bc_steps": args.bc_steps}, indent=2))
+            for name, value in (("bc_loss", bc_final_loss), ("eval_return", g_mean), ("eval_success", g_success)):
+                writer.add_scalar(f"generator/{name}", value, 0)
+            if algo == "bc":
+                write_eval_csv(run_dir / "eval.csv", [eval_row(0, g_mean, g_std, g_success, g_norm)])
+                writer.close()
+                return run_dir
+            if algo == "bc-finetune":  # the actor starts as the generator, then plain TD3
+                actor.load_state_dict(generator.state_dict())
+        actor_target.load_state_dict(actor.state_dict())
+        critic_target.load_state_dict(critic.state_dict())
+        if fixed is not None and algo in ("ddpgfd", "sacfd"):
+            # "they pre-train the model and store the demonstrations in the replay buffer"
+            for i in range(args.pretrain_steps):
+                pretrain_losses = learn(i, None)
+            if args.pretrain_steps:
+                print(f"pretrained on {rb.num_fixed} demo transitions for {args.pretrain_steps} updates: "
+                      + " ".join(f"{k} {v.item():.3g}" for k, v in pretrain_losses.items()))
         start_step = 0
         obs, _ = env.reset(seed=args.seed)
-        ou_noise = ou_reset(act_dim, args.ou_mu)
+        noise = ou_reset(act_dim, args.ou_mu)
         episode = {"return": 0.0, "length": 0}
-    generator.requires_grad_(False)
+    if generator is not None:
+        generator.requires_grad_(False)
 
+    # methods that start from scratch explore uniformly at first, as Fujimoto's TD3 does
+    random_warmup = algo == "td3" or (algo in ("ddpgfd", "sacfd") and fixed is None)
     losses = {}
     step_clock, step_clock_start = time.time(), start_step
-    for global_step in range(start_step, t_max):
-        w = schedule(global_step, t_max, t1, t2, args.explore_floor, args.bc_floor)
+    for global_step in range(start_step, args.total_timesteps):
+        w = td3fg_weights(global_step, args) if algo == "td3fg" else None
 
-        # TD3fG part 2: act with Eq. (7), the OU noise and the generator's action as a decaying bias.
-        with torch.inference_mode():
-            obs_t = as_tensor(obs)
-            pi_action = actor(obs_t).cpu().numpy()
-            generator_action = generator(obs_t).cpu().numpy() if w.beta > 0 else 0.0
-        ou_noise = ou_step(ou_noise, np_rng, args.ou_theta, args.ou_mu, args.ou_sigma, args.ou_dt)
-        action = exploration_action(pi_action, ou_noise, generator_action, w, low, high, args.generator_bias)
+        # act
+        if algo == "td3fg" or args.exploration_noise == "ou":
+            noise = ou_step(noise, np_rng, args.ou_theta, args.ou_mu, args.ou_sigma, args.ou_dt)
+        if random_warmup and global_step < args.learning_starts:
+            action = env.action_space.sample()
+        elif algo == "sacfd":
+            with torch.inference_mode():
+                action = actor.sample(as_tensor(obs))[0].cpu().numpy()
+        else:
+            with torch.inference_mode():
+                obs_t = as_tensor(obs)
+                pi_action = actor(obs_t).cpu().numpy()
+                g_action = generator(obs_t).cpu().numpy() if algo == "td3fg" and w.beta > 0 else 0.0
+            if algo == "td3fg":
+                # TD3fG part 2: Eq. (7), the OU noise and the generator's action as a decaying bias
+                action = exploration_action(pi_action, noise, g_action, w, low, high, args.generator_bias)
+            else:
+                if args.exploration_noise == "gaussian":
+                    noise = args.gaussian_std * np_rng.standard_normal(act_dim)
+                action = np.clip(pi_action + noise * (high - low) / 2.0, low, high)
 
         next_obs, reward, terminated, truncated, info = env.step(action)
-        rb.add(obs, action, reward, next_obs, terminated)
+        rb.add(obs, action, reward, next_obs, terminated, truncated)
         obs = next_obs
         episode["return"] += float(reward)
         episode["length"] += 1
@@ -660,45 +1013,25 @@ def train(args):
             writer.add_scalar("charts/episodic_return", episode["return"], global_step)
             writer.add_scalar("charts/episodic_length", episode["length"], global_step)
             obs, _ = env.reset()
-            ou_noise = ou_reset(act_dim, args.ou_mu)  # the OU process restarts with each episode
+            noise = ou_reset(act_dim, args.ou_mu)  # the OU process restarts with each episode
             episode = {"return": 0.0, "length": 0}
 
         if global_step >= args.learning_starts:
-            batch = rb.sample(args.batch_size, sample_rng)
-            qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
-            critic_opt.zero_grad(set_to_none=True)
-            qf_loss.backward()
-            critic_opt.step()
-            losses["qf_loss"] = qf_loss.detach()
-
-            if global_step % args.policy_delay == 0:
-                # TD3fG part 3: the actor follows Eq. (9) on replay states, then targets move (TD3).
-                pi = actor(batch["obs"])
-                critic.requires_grad_(False)  # the actor's gradient flows through Q1; Q1's own is not needed
-                q1 = critic(batch["obs"], pi, num_critics=1)[0]
-                with torch.no_grad():
-                    g = generator(batch["obs"])
-                actor_loss, bc = td3fg_actor_loss(pi, g, q1, w.eps, w.delta, args.q_norm)
-                actor_opt.zero_grad(set_to_none=True)
-                actor_loss.backward()
-                actor_opt.step()
-                critic.requires_grad_(True)
-                soft_update(actor_target, actor, args.tau)
-                soft_update(critic_target, critic, args.tau)
-                losses.update(actor_loss=actor_loss.detach(), bc_loss=bc.detach(), q1=q1.mean().detach())
+            losses.update(learn(global_step, w))
 
         step = global_step + 1
-        if step % args.log_every == 0:
-            for name, value in losses.items():  # the only host syncs of the loop, once per log interval
+        is_eval = step % args.eval_every == 0 or step == args.total_timesteps
+        if step % args.log_every == 0 or is_eval:
+            check_finite(losses, step, run_dir)  # the only host syncs of the loop, once per log interval
+            for name, value in losses.items():
                 writer.add_scalar(f"losses/{name}", value.item(), step)
-            for name in ("alpha", "beta", "eps", "delta"):
-                writer.add_scalar(f"schedule/{name}", getattr(w, name), step)
-        if step % args.eval_every == 0 or step == t_max:
+            for name, value in (vars(w).items() if w else ()):
+                writer.add_scalar(f"schedule/{name}", value, step)
+        if is_eval:
             sps = (step - step_clock_start) / (time.time() - step_clock)
             ret_mean, ret_std, success = evaluate(actor, eval_env, args.eval_episodes, args.seed + 100, device)
-            norm = normalized_score(ret_mean, demos["ref_scores"])
-            eval_rows.append({"step": step, "return_mean": ret_mean, "return_std": ret_std, "success": success,
-                              "normalized": "" if norm is None else norm, "wall_time": time.time()})
+            norm = normalized_score(ret_mean, ref_scores)
+            eval_rows.append(eval_row(step, ret_mean, ret_std, success, norm))
             write_eval_csv(run_dir / "eval.csv", eval_rows)
             writer.add_scalar("eval/return", ret_mean, step)
             writer.add_scalar("eval/success", success, step)
@@ -711,14 +1044,12 @@ def train(args):
                   + loss_text, flush=True)
             if args.save_model:
                 save_checkpoint(run_dir / "checkpoint.pt", {
-                    "step": step, "actor": actor.state_dict(), "actor_target": actor_target.state_dict(),
-                    "critic": critic.state_dict(), "critic_target": critic_target.state_dict(),
-                    "generator": generator.state_dict(), "actor_opt": actor_opt.state_dict(),
-                    "critic_opt": critic_opt.state_dict(), "replay_buffer": rb.state_dict(),
+                    "step": step, **{key: module.state_dict() for key, module in nets.items()},
+                    "log_alpha": log_alpha.detach(), "replay_buffer": rb.state_dict(),
                     "torch_rng": torch.get_rng_state(), "sample_rng": sample_rng.get_state(),
-                    "np_rng": np_rng.bit_generator.state, "env_state": get_env_state(env), "obs": obs,
-                    "ou_noise": ou_noise, "episode": episode, "bc_final_loss": bc_final_loss,
-                    "generator_eval": generator_eval, "env_id": args.env_id})
+                    "np_rng": np_rng.bit_generator.state, "env_state": get_env_state(env),
+                    "action_space_rng": env.action_space.np_random.bit_generator.state, "obs": obs,
+                    "noise": noise, "episode": episode, "env_id": args.env_id, "algo": algo})
             step_clock, step_clock_start = time.time(), step
     writer.close()
     env.close()
@@ -726,14 +1057,28 @@ def train(args):
     return run_dir
 
 
+def eval_row(step, ret_mean, ret_std, success, norm):
+    return {"step": step, "return_mean": ret_mean, "return_std": ret_std, "success": success,
+            "normalized": "" if norm is None else norm, "wall_time": time.time()}
+
+
+def check_finite(losses, step, run_dir):
+    """Stop on a NaN or infinite loss before it reaches a checkpoint: the last one saved stays good."""
+    bad = [name for name, value in losses.items() if not torch.isfinite(value).all()]
+    if bad:
+        raise UserError(f"non-finite {', '.join(bad)} at step {step}; the last good checkpoint is in {run_dir} "
+                        f"(lower the learning rates, or check the rewards)")
+
+
 def main(argv=None):
     parser = make_parser()
     argv = sys.argv[1:] if argv is None else argv
     try:
         args = parser.parse_args(argv)
+        given = given_flags(parser, args)
         if args.resume:
-            args = resume_args(parser, argv, args.resume)
-        check_args(args)
+            args = resume_args(parser, args, args.resume)
+        check_args(args, given)
         train(args)
     except UserError as e:
         print(f"td3fg.py: error: {e}", file=sys.stderr)

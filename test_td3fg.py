@@ -252,7 +252,7 @@ def test_twin_critic_equals_two_separate_critics():
 def test_replay_buffer_wraps_and_returns_what_was_stored():
     rb = td3fg.ReplayBuffer(3, 2, 1, "cpu")
     for i in range(5):
-        rb.add(np.full(2, i), np.full(1, -i), float(i), np.full(2, i + 1), i == 4)
+        rb.add(np.full(2, i), np.full(1, -i), float(i), np.full(2, i + 1), i == 4, False)
     assert rb.size == 3 and rb.pos == 2
     batch = rb.get(torch.tensor([0, 1, 2]))
     np.testing.assert_array_equal(batch["rewards"].numpy(), [3.0, 4.0, 2.0])
