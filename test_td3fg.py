@@ -514,3 +514,268 @@ def test_demos_collect_refuses_a_checkpoint_of_another_env(data_root, tmp_path, 
                       "--out", "local/x/y-v0")
     assert "trained on AdroitHandDoor-v1, not AdroitHandHammer-v1" in err
     assert not (data_root / "local/x").exists()
+
+
+# --- baselines and ablations (issue: every method of Sections VI and VII is a flag) ------------------------------
+def small_buffer_with_demos():
+    """Capacity 8: 3 demo transitions (one episode) in fixed slots, then room for 5 agent transitions."""
+    demo = {"obs": np.zeros((3, 1)), "actions": np.zeros((3, 1)), "rewards": np.array([1.0, 2.0, 3.0]),
+            "next_obs": np.arange(1, 4).reshape(3, 1), "terminations": np.zeros(3), "ends": np.array([0, 0, 1.0])}
+    return td3fg.ReplayBuffer(8, 1, 1, "cpu", fixed=demo, prioritized=True)
+
+
+def test_demos_stay_in_the_buffer_after_it_wraps():
+    rb = small_buffer_with_demos()
+    for i in range(12):
+        rb.add(np.full(1, 10 + i), np.zeros(1), 10.0 + i, np.full(1, 11 + i), False, False)
+    assert rb.size == 8 and rb.num_fixed == 3
+    np.testing.assert_array_equal(rb.data["rewards"][:3].numpy(), [1.0, 2.0, 3.0])
+    # 12 agent transitions through 5 slots: the newest five, written in the wrapped order
+    np.testing.assert_array_equal(rb.data["rewards"][3:].numpy(), [20.0, 21.0, 17.0, 18.0, 19.0])
+    assert rb.newest() == 4 and rb.following(torch.tensor([7]))[0] == 3
+
+
+def test_ddpgfd_n_step_target_stops_at_episode_end_newest_transition_and_wraps():
+    rb = small_buffer_with_demos()
+    gamma = 0.5
+    for i, (r, end) in enumerate([(1.0, False), (1.0, True), (4.0, False), (8.0, False), (16.0, False),
+                                  (32.0, False)]):
+        rb.add(np.full(1, i), np.zeros(1), r, np.full(1, 100 + i), False, end)
+    # slots 3..7 hold agent transitions 1..5 (transition 0 was overwritten); slot 3 holds transition 5
+    nstep = td3fg.n_step_returns(rb, torch.tensor([0, 1, 4, 5, 6]), n=3, gamma=gamma)
+    expected = [1 + 0.5 * 2 + 0.25 * 3,  # demo episode, three steps
+                2 + 0.5 * 3,  # stops at the demo episode's end
+                1.0,  # transition 1 ended its episode
+                4 + 0.5 * 8 + 0.25 * 16,  # three steps in the agent's episode
+                8 + 0.5 * 16 + 0.25 * 32]  # wraps from slot 7 to slot 3 and stops at the newest transition
+    np.testing.assert_allclose(nstep["returns"].numpy(), expected)
+    np.testing.assert_allclose(nstep["discount"].numpy(), [0.125, 0.25, 0.5, 0.125, 0.125])
+    np.testing.assert_array_equal(nstep["next_obs"][:, 0].numpy(), [3, 3, 101, 104, 105])
+
+
+def test_ddpgfd_priorities_and_their_update_in_a_run(tmp_path):
+    p = td3fg.ddpgfd_priorities(torch.tensor([0.5, -2.0]), torch.tensor([[1.0, 1.0], [0.0, 3.0]]),
+                                torch.tensor([1.0, 0.0]), lambda_actor=0.1, eps=1e-3, eps_demo=1.0)
+    np.testing.assert_allclose(p.numpy(), [0.25 + 0.1 * 2 + 1e-3 + 1.0, 4.0 + 0.1 * 9 + 1e-3])
+    run_dir = run(tmp_path, "--algo", "ddpgfd", "--env-id", DOOR, "--total-timesteps", "300", "--eval-every",
+                  "300", "--pretrain-steps", "20", "--num-demos", "5")
+    rb = torch.load(run_dir / "checkpoint.pt", weights_only=False)["replay_buffer"]
+    demo_p = rb["priorities"][: rb["num_fixed"]]
+    assert rb["num_fixed"] == 1000 and (demo_p >= 1.0).all()  # every demo keeps its bonus eps_D
+    assert (rb["priorities"] != 1.0).sum() > 100  # sampled transitions got their TD-error priority
+
+
+def test_ddpgfd_critic_loss_is_one_step_plus_weighted_n_step():
+    torch.manual_seed(0)
+    low, high = -np.ones(1, np.float32), np.ones(1, np.float32)
+    actor, critic = td3fg.Actor(2, 1, [8], low, high), td3fg.TwinCritic(2, 1, [8], num_critics=1)
+    batch = {"obs": torch.randn(4, 2), "actions": torch.randn(4, 1), "rewards": torch.randn(4),
+             "next_obs": torch.randn(4, 2), "terminations": torch.tensor([0.0, 1.0, 0.0, 0.0])}
+    nstep = {"returns": torch.randn(4), "next_obs": torch.randn(4, 2), "discount": torch.full((4,), 0.9**3),
+             "terminations": torch.tensor([0.0, 1.0, 1.0, 0.0])}
+    weights = torch.tensor([1.0, 0.5, 0.25, 1.0])
+    loss, td = td3fg.ddpgfd_critic_loss(batch, nstep, actor, critic, critic, 0.9, 0.7, weights)
+    q_at = lambda o: critic(o, actor(o))[0]
+    q = critic(batch["obs"], batch["actions"])[0]
+    y1 = batch["rewards"] + 0.9 * (1 - batch["terminations"]) * q_at(batch["next_obs"])
+    yn = nstep["returns"] + 0.9**3 * (1 - nstep["terminations"]) * q_at(nstep["next_obs"])
+    expected = (weights * ((q - y1) ** 2 + 0.7 * (q - yn) ** 2)).mean()
+    torch.testing.assert_close(loss, expected)
+    torch.testing.assert_close(td, (q - y1).detach())
+
+
+def test_sac_entropy_tuned_target_and_temperature():
+    y = td3fg.sac_target(torch.tensor([1.0, 1.0]), torch.tensor([[2.0, 5.0], [3.0, 4.0]]),
+                         torch.tensor([-1.0, 0.5]), torch.tensor([0.0, 1.0]), gamma=0.9, alpha=0.2)
+    np.testing.assert_allclose(y.numpy(), [1 + 0.9 * (2.0 + 0.2), 1.0])
+    log_alpha = torch.zeros(1, requires_grad=True)
+    td3fg.sac_alpha_loss(log_alpha, torch.tensor([1.0, 1.0]), target_entropy=-2.0).backward()
+    assert log_alpha.grad.item() > 0  # entropy -log pi = -1 is above the target -2: alpha goes down
+    low, high = -2 * np.ones(3, np.float32), 2 * np.ones(3, np.float32)
+    actor = td3fg.GaussianActor(4, 3, [16], low, high)
+    action, log_prob = actor.sample(torch.randn(100, 4))
+    assert action.abs().max() <= 2.0 and log_prob.shape == (100,) and torch.isfinite(log_prob).all()
+
+
+def test_q_filter_keeps_bc_only_where_the_generator_looks_better():
+    mask = td3fg.q_filter_mask(torch.tensor([3.0, 1.0, 2.0]), torch.tensor([1.0, 2.0, 2.0]))
+    np.testing.assert_array_equal(mask.numpy(), [1.0, 0.0, 0.0])
+    pi, g = torch.zeros(3, 2), torch.ones(3, 2)
+    _, bc = td3fg.td3fg_actor_loss(pi, g, torch.zeros(3), 1.0, 0.0, False, mask)
+    assert bc.item() == pytest.approx(2.0 / 3)  # Eq. (13): the batch mean of the masked distances
+
+
+def test_ablation_switches_change_only_their_weight():
+    args = td3fg.make_parser().parse_args([])
+    td3fg.check_args(args, set())
+    t = args.t_max // 4
+    full = td3fg.td3fg_weights(t, args)
+    for flags, changed in ((["--no-bc-loss"], {"eps": 0.0, "delta": 1.0}), (["--no-generator-noise"], {"beta": 0.0}),
+                           (["--no-ou-noise"], {"alpha": 0.0}),
+                           (["--schedule", "constant"], {"alpha": 1.0, "beta": 1.0, "eps": 1.0, "delta": 0.0})):
+        a = td3fg.make_parser().parse_args(flags)
+        td3fg.check_args(a, set())
+        assert vars(td3fg.td3fg_weights(t, a)) == {**vars(full), **changed}
+
+
+def test_bc_finetune_starts_at_the_generators_weights(tmp_path):
+    run_dir = run(tmp_path, "--algo", "bc-finetune", "--env-id", DOOR, "--total-timesteps", "100",
+                  "--eval-every", "100", "--learning-starts", "1000")
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    for (name, a), g in zip(ckpt["actor"].items(), ckpt["generator"].values()):
+        torch.testing.assert_close(a, g, rtol=0, atol=0, msg=name)
+    rows = read_csv(run_dir / "eval.csv")
+    assert float(rows[0]["return_mean"]) == pytest.approx(json.loads((run_dir / "generator.json").read_text())
+                                                          ["return_mean"])
+
+
+def test_bc_is_the_generator_evaluated(tmp_path):
+    run_dir = run(tmp_path, "--algo", "bc", "--env-id", DOOR)
+    rows = read_csv(run_dir / "eval.csv")
+    assert [int(r["step"]) for r in rows] == [0]
+    assert float(rows[0]["return_mean"]) == pytest.approx(json.loads((run_dir / "generator.json").read_text())
+                                                          ["return_mean"])
+
+
+@pytest.mark.parametrize("algo, steps", [("td3", "8000"), ("sacfd", "5000")])
+def test_td3_and_sac_learn_pendulum(tmp_path, algo, steps):
+    flags = ["--algo", algo, "--env-id", "Pendulum-v1", "--total-timesteps", steps, "--learning-starts", "1000",
+             "--eval-every", steps, "--eval-episodes", "5", "--hidden-sizes", "64", "64", "--batch-size", "128",
+             "--torch-threads", "1", "--runs-dir", str(tmp_path), "--run-name", algo, "--no-save-model"]
+    if algo == "sacfd":
+        flags += ["--dataset", "none", "--critic-lr", "1e-3"]
+    td3fg.main(flags)
+    final = float(read_csv(tmp_path / algo / "eval.csv")[-1]["return_mean"])
+    env = td3fg.make_env("Pendulum-v1")
+    random_return = np.mean([random_episode(env, seed) for seed in range(100, 105)])
+    assert random_return < -900 and final > random_return + 500
+
+
+def random_episode(env, seed):
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    ret, done = 0.0, False
+    while not done:
+        _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+        ret, done = ret + r, terminated or truncated
+    return ret
+
+
+ABLATIONS = [[], ["--q-filter"], ["--demo-replay", "500"], ["--no-bc-loss"], ["--no-generator-noise"],
+             ["--no-ou-noise"], ["--schedule", "constant"], ["--generator-bias", "mix"], ["--no-q-norm"],
+             ["--bc-floor", "0.1", "--explore-floor", "0.1"]]
+
+
+@pytest.mark.parametrize("flags", ABLATIONS, ids=lambda f: " ".join(f) or "default")
+def test_every_ablation_runs(tmp_path, flags):
+    run_dir = run(tmp_path, "--env-id", HAMMER, "--total-timesteps", "300", "--eval-every", "300",
+                  "--learning-starts", "100", *flags)
+    assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [300]
+
+
+@pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
+@pytest.mark.parametrize("algo", td3fg.ALGOS)
+def test_every_method_runs_on_every_env(tmp_path, env_id, algo):
+    extra = ["--pretrain-steps", "5"] if algo in ("ddpgfd", "sacfd") else []
+    run_dir = run(tmp_path, "--algo", algo, "--env-id", env_id, "--total-timesteps", "150", "--eval-every",
+                  "150", "--learning-starts", "100", "--num-demos", "3", *extra)
+    steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
+    assert steps == ([0] if algo == "bc" else [150])
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--algo", "td3", "--q-filter"], "--algo td3 does not use --q-filter"),
+    (["--algo", "sacfd", "--n-step", "5"], "--algo sacfd does not use --n-step"),
+    (["--algo", "ddpgfd", "--policy-delay", "3"], "--algo ddpgfd does not use --policy-delay"),
+    (["--algo", "td3fg", "--exploration-noise", "ou"], "--algo td3fg does not use --exploration-noise"),
+    (["--algo", "td3", "--dataset", "local/hammer/weak-v0"], "--algo td3 uses no demonstrations"),
+    (["--dataset", "none"], "--algo td3fg needs demonstrations"),
+    (["--t1", "0"], "--t1 must lie in (0, Tmax=1000000]"),
+    (["--t2", "2000000"], "--t2 must lie in (0, Tmax=1000000]"),
+    (["--num-demos", "0"], "--num-demos must be positive"),
+    (["--num-demos", "-3"], "--num-demos must be positive"),
+    (["--demo-replay", "30000"], "--demo-replay 30000 is more than the 20000 demo transitions"),
+])
+def test_conflicting_or_bad_flags_give_one_line_error(tmp_path, capsys, flags, message):
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--runs-dir", str(tmp_path / "runs"), *flags])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "runs").exists()
+
+
+# --- robustness: resume, corrupt checkpoints, kills, non-finite losses -------------------------------------------
+def listing(folder):
+    return sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in folder.iterdir())
+
+
+def test_resume_of_a_truncated_checkpoint_is_refused_and_changes_nothing(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "400", "--eval-every", "200")
+    data = (run_dir / "checkpoint.pt").read_bytes()
+    (run_dir / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    before = listing(run_dir)
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--resume", str(run_dir), "--total-timesteps", "600"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "checkpoint.pt cannot be read" in err
+    assert listing(run_dir) == before
+
+
+def test_resume_with_changed_flags_needs_force_and_a_new_budget_keeps_tmax(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "200", "--eval-every", "200")
+    before = listing(run_dir)
+    with pytest.raises(SystemExit):
+        td3fg.main(["--resume", str(run_dir), "--bc-floor", "0.3", "--gamma", "0.9"])
+    err = capsys.readouterr().err
+    assert "--bc-floor 0.3 (saved 0.0), --gamma 0.9 (saved 0.99)" in err and "--force" in err
+    assert listing(run_dir) == before
+    td3fg.main(["--resume", str(run_dir), "--total-timesteps", "400", "--eval-every", "100"])
+    saved = json.loads((run_dir / "args.json").read_text())["args"]
+    assert saved["total_timesteps"] == 400 and saved["t_max"] == 200 and saved["t1"] == 100
+    assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [200, 300, 400]
+    td3fg.main(["--resume", str(run_dir), "--total-timesteps", "500", "--bc-floor", "0.3", "--force"])
+    assert json.loads((run_dir / "args.json").read_text())["args"]["bc_floor"] == 0.3
+
+
+def test_eval_every_beyond_the_budget_warns_and_evaluates_at_the_end(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "250", "--eval-every", "10000")
+    assert "warning: --eval-every 10000 is beyond the budget" in capsys.readouterr().err
+    assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [250]
+
+
+def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        run(tmp_path, "--env-id", DOOR, "--total-timesteps", "1000", "--eval-every", "200", "--log-every", "50",
+            "--learning-starts", "200", "--critic-lr", "1e30", "--actor-lr", "1e30")
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "non-finite" in err and "qf_loss" in err and len(err.splitlines()) == 1
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert ckpt["step"] == 200 and all(torch.isfinite(v).all() for v in ckpt["critic"].values())
+
+
+def test_a_run_killed_with_sigkill_resumes_with_nothing_lost_or_doubled(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run_dir = tmp_path / "killed"
+    cmd = [sys.executable, "td3fg.py", "--runs-dir", str(tmp_path), "--run-name", "killed", *TINY,
+           "--env-id", HAMMER, "--total-timesteps", "1200", "--eval-every", "200"]
+    proc = subprocess.Popen(cmd, cwd=Path(td3fg.__file__).parent, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.3)  # somewhere after the first checkpoint: between evals, or in the middle of one
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"]
+    assert killed_at < 1200
+    td3fg.main(["--resume", str(run_dir)])
+    steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
+    assert steps == [200, 400, 600, 800, 1000, 1200]
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"] == 1200
