@@ -779,3 +779,63 @@ def test_a_run_killed_with_sigkill_resumes_with_nothing_lost_or_doubled(tmp_path
     steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
     assert steps == [200, 400, 600, 800, 1000, 1200]
     assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"] == 1200
+
+
+# --- benchmarks/sweep.py and benchmarks/plot.py ------------------------------------------------------------------
+def sweep_args(tmp_path, *extra):
+    config = " ".join(TINY[:-2]) + " --eval-every 200"  # the runner sets the threads
+    return ["--envs", DOOR, "--seeds", "0", "1", "--config", "tiny", config, "--config", "tiny-paper",
+            config + " --no-q-norm", "--total-timesteps", "400", "--runs-dir", str(tmp_path / "runs"),
+            "--parallel", "2", *extra]
+
+
+def test_sweep_runs_the_grid_skips_finished_runs_and_resumes_stopped_ones(tmp_path, capsys):
+    import benchmarks.sweep as sweep
+
+    # one cell of the grid was stopped at its first checkpoint, as if the machine went down
+    args = sweep.make_parser().parse_args(sweep_args(tmp_path))
+    stopped_dir, stopped_argv = next((d, a) for d, a in sweep.jobs(args) if d.name == "door__tiny__s1")
+    stop_at_first_checkpoint(stopped_argv)
+    assert sweep.main(sweep_args(tmp_path, "--publish", str(tmp_path / "published"))) == 0
+    assert "0 runs finished, 4 to run" in capsys.readouterr().out
+    runs = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert runs == ["door__tiny-paper__s0", "door__tiny-paper__s1", "door__tiny__s0", "door__tiny__s1"]
+    for name in runs:
+        assert [int(r["step"]) for r in read_csv(tmp_path / "runs" / name / "eval.csv")] == [200, 400]
+    assert "resumed" in (stopped_dir / "stdout.log").read_text()
+    assert json.loads((tmp_path / "runs/door__tiny-paper__s1/args.json").read_text())["args"]["q_norm"] is False
+    published = tmp_path / "published" / "door__tiny__s0"
+    assert sorted(p.name for p in published.iterdir()) == ["args.json", "eval.csv", "generator.json", "stdout.log"]
+    assert sweep.main(sweep_args(tmp_path)) == 0
+    assert "4 runs finished, 0 to run" in capsys.readouterr().out
+
+
+def test_sweep_on_ray_if_installed(tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2)
+    try:
+        import benchmarks.sweep as sweep
+
+        assert sweep.main(sweep_args(tmp_path, "--ray-address", "local")) == 0
+    finally:
+        ray.shutdown()
+
+
+def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
+    import benchmarks.plot
+
+    for seed, returns in ((0, [1.0, 5.0, 3.0, 4.0]), (1, [2.0, 6.0, 5.0, 6.0]), (2, [0.0, 1.0, 2.0, 8.0])):
+        d = tmp_path / f"hammer__td3fg__s{seed}"
+        d.mkdir()
+        td3fg.write_eval_csv(d / "eval.csv", [td3fg.eval_row(1000 * (i + 1), r, 0.0, 0.5, None)
+                                              for i, r in enumerate(returns)])
+        (d / "generator.json").write_text(json.dumps({"return_mean": 10.0 * seed}))
+    benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out")])
+    assert (tmp_path / "out" / "hammer.png").stat().st_size > 1000
+    row = capsys.readouterr().out.splitlines()[-1].strip("| ").split(" | ")
+    assert row[:4] == ["hammer", "td3fg", "3", "4,000"]
+    # per seed: final 4, 6, 8; mean of the last three evals 4, 5.67, 3.67; best 5, 6, 8
+    assert row[4].startswith("6 [") and row[5].startswith("4 [") and row[6].startswith("6 [")
+    low, high = (float(x) for x in row[4][row[4].index("[") + 1:-1].split(", "))
+    assert 4 <= low <= 6 <= high <= 8  # the bootstrap interval of the final returns
+    assert row[7:] == ["6", "50%", "50%", "10"]

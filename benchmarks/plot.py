@@ -1,0 +1,154 @@
+"""Learning curves and a results table from td3fg.py run folders.
+
+    python benchmarks/plot.py results/runs --out results
+
+Run folders are named <env>__<config>__s<seed> (as benchmarks/sweep.py names them); the seeds of one
+<env>__<config> form a group. For each env, writes <out>/<env>.png: eval return and success rate vs env steps,
+the mean over seeds with a 95% bootstrap band. Prints a markdown table per group: the final eval, the mean of
+the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
+interquartile mean (IQM) of the final returns over seeds and the generator's own score.
+"""
+
+import argparse
+import csv
+import json
+import re
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+RUN_NAME = re.compile(r"^(?P<env>[^_]+)__(?P<config>.+)__s(?P<seed>\d+)$")
+
+
+def read_run(run_dir):
+    with open(run_dir / "eval.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    run = {k: np.array([float(r[k]) for r in rows]) for k in ("step", "return_mean", "success")}
+    run["generator"] = generator_return(run_dir)
+    return run
+
+
+def generator_return(run_dir):
+    """The generator's own eval return: generator.json, or the "generator:" line of a run's stdout.log."""
+    if (run_dir / "generator.json").exists():
+        return json.loads((run_dir / "generator.json").read_text())["return_mean"]
+    log = run_dir / "stdout.log"
+    match = re.search(r"^generator:.*eval return (-?[\d.]+)", log.read_text(), re.M) if log.exists() else None
+    return float(match[1]) if match else None
+
+
+def load_groups(roots):
+    groups = defaultdict(dict)
+    for root in roots:
+        for eval_csv in sorted(Path(root).glob("*/eval.csv")):
+            match = RUN_NAME.match(eval_csv.parent.name)
+            if match:
+                groups[(match["env"], match["config"])][int(match["seed"])] = read_run(eval_csv.parent)
+    return groups
+
+
+def bootstrap_ci(values, statistic=np.mean, n=2000, seed=0):
+    """statistic(values) and its 95% percentile-bootstrap interval over the seeds."""
+    values = np.asarray(values, dtype=float)
+    rng = np.random.default_rng(seed)
+    stats = [statistic(rng.choice(values, len(values))) for _ in range(n)]
+    return float(statistic(values)), float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def iqm(values):
+    """Interquartile mean: the mean of the middle 50% (rliable's aggregate), by sorted position."""
+    v = np.sort(np.asarray(values, dtype=float))
+    cut = int(np.floor(0.25 * len(v)))
+    return float(v[cut: len(v) - cut].mean())
+
+
+def summary(runs):
+    """Per-seed final / last-3 mean / best eval return and final success, over the steps all seeds share."""
+    common = min(len(r["step"]) for r in runs.values())
+    out = {"final": [], "last3": [], "best": [], "success": [], "success_last3": [], "steps": 0}
+    for r in runs.values():
+        ret = r["return_mean"][:common]
+        out["final"].append(ret[-1])
+        out["last3"].append(ret[-3:].mean())
+        out["best"].append(ret.max())
+        out["success"].append(r["success"][:common][-1])
+        out["success_last3"].append(r["success"][:common][-3:].mean())
+        out["steps"] = int(r["step"][common - 1])
+    return out
+
+
+def fmt(values):
+    mean, low, high = bootstrap_ci(values)
+    return f"{mean:.0f} [{low:.0f}, {high:.0f}]"
+
+
+def table(groups):
+    lines = ["| env | config | seeds | steps | final | mean of last 3 | best | IQM final | success final | "
+             "success last 3 | generator |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (env, config), runs in sorted(groups.items()):
+        s = summary(runs)
+        gens = [r["generator"] for r in runs.values() if r["generator"] is not None]
+        gen = f"{np.mean(gens):.0f}" if gens else "–"
+        lines.append(f"| {env} | {config} | {len(runs)} | {s['steps']:,} | {fmt(s['final'])} | {fmt(s['last3'])} | "
+                     f"{fmt(s['best'])} | {iqm(s['final']):.0f} | {np.mean(s['success']):.0%} | "
+                     f"{np.mean(s['success_last3']):.0%} | {gen} |")
+    return "\n".join(lines)
+
+
+def band(curves):
+    """Mean and 95% bootstrap band at each step, over the curves (seeds)."""
+    curves = np.asarray(curves, dtype=float)
+    stats = [bootstrap_ci(curves[:, i]) for i in range(curves.shape[1])]
+    return tuple(np.array(x) for x in zip(*stats))
+
+
+def plot(groups, out_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for env in sorted({env for env, _ in groups}):
+        fig, (ax_ret, ax_succ) = plt.subplots(1, 2, figsize=(11, 4))
+        for (e, config), runs in sorted(groups.items()):
+            if e != env:
+                continue
+            common = min(len(r["step"]) for r in runs.values())
+            steps = next(iter(runs.values()))["step"][:common]
+            for ax, key in ((ax_ret, "return_mean"), (ax_succ, "success")):
+                mean, low, high = band([r[key][:common] for r in runs.values()])
+                line, = ax.plot(steps, mean, label=f"{config} ({len(runs)} seeds)")
+                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
+        ax_ret.set_ylabel("eval return")
+        ax_succ.set_ylabel("eval success rate")
+        for ax in (ax_ret, ax_succ):
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+        ax_ret.legend(fontsize=8)
+        fig.suptitle(f"{env}: mean over seeds, 95% bootstrap band")
+        fig.tight_layout()
+        path = Path(out_dir) / f"{env}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Learning curves and a results table from td3fg.py runs.")
+    p.add_argument("roots", nargs="+", help="folders holding run folders <env>__<config>__s<seed>/")
+    p.add_argument("--out", default="results", help="where the PNGs go")
+    args = p.parse_args(argv)
+    groups = load_groups(args.roots)
+    if not groups:
+        raise SystemExit(f"plot.py: error: no <env>__<config>__s<seed>/eval.csv under {', '.join(args.roots)}")
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    for path in plot(groups, args.out):
+        print(f"wrote {path}")
+    print(table(groups))
+
+
+if __name__ == "__main__":
+    main()
