@@ -94,6 +94,8 @@ def make_parser():
     add("--force", action="store_true", help="with --resume: accept flags that differ from the saved ones")
     add("--torch-threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     add("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    add("--bf16", action="store_true",
+        help="updates with bfloat16 matmuls (torch.autocast): faster on CPUs with AMX, different numerics")
     # demonstrations and the generator
     add("--dataset", default=None,
         help="Minari dataset id (default: the shipped one for --env-id; 'none': no demos, for td3/ddpgfd/sacfd)")
@@ -381,7 +383,7 @@ class Actor(nn.Module):
         self.register_buffer("action_bias", torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, obs):
-        return torch.tanh(self.net(obs)) * self.action_scale + self.action_bias
+        return torch.tanh(self.net(obs).float()) * self.action_scale + self.action_bias
 
 
 class GaussianActor(nn.Module):
@@ -399,12 +401,12 @@ class GaussianActor(nn.Module):
         self.register_buffer("action_bias", torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, obs):
-        return torch.tanh(self.mean(self.trunk(obs))) * self.action_scale + self.action_bias
+        return torch.tanh(self.mean(self.trunk(obs)).float()) * self.action_scale + self.action_bias
 
     def sample(self, obs):
         """A reparameterised action and its log-probability under the squashed Gaussian."""
         h = self.trunk(obs)
-        mean, log_std = self.mean(h), torch.tanh(self.log_std(h))
+        mean, log_std = self.mean(h).float(), torch.tanh(self.log_std(h).float())
         log_std = self.LOG_STD_MIN + 0.5 * (self.LOG_STD_MAX - self.LOG_STD_MIN) * (log_std + 1)
         normal = torch.distributions.Normal(mean, log_std.exp())
         x = normal.rsample()
@@ -435,7 +437,7 @@ class TwinCritic(nn.Module):
             x = torch.baddbmm(b[:k], x, w[:k])
             if i < len(self.weights) - 1:
                 x = torch.relu(x)
-        return x.squeeze(-1)
+        return x.squeeze(-1).float()
 
 
 def soft_update(target, online, tau):
@@ -857,20 +859,24 @@ def train(args):
         pick = np.sort(np.random.default_rng(args.seed).choice(len(demos["obs"]), args.demo_replay, replace=False))
         fixed = {k: demos[k][pick] for k in ReplayBuffer.FIELDS}
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, fixed, prioritized=algo == "ddpgfd")
+    # --bf16: the networks' matmuls in bfloat16 (AMX on recent x86 CPUs), their outputs and all losses in fp32
+    mixed_precision = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
 
     def learn(global_step, w):
         """One gradient step of the method's critic and, on its schedule, of its actor."""
         idx, batch, is_weights = rb.sample(args.batch_size, sample_rng, args.per_alpha, args.per_beta)
         out = {}
         # critic
-        if algo == "ddpgfd":
-            nstep = n_step_returns(rb, idx, args.n_step, args.gamma)
-            qf_loss, td_error = ddpgfd_critic_loss(batch, nstep, actor_target, critic, critic_target,
-                                                   args.gamma, args.lambda_n, is_weights)
-        elif algo == "sacfd":
-            qf_loss = sac_critic_loss(batch, actor, critic, critic_target, log_alpha.exp().detach(), args.gamma)
-        else:  # td3fg, td3, bc-finetune: TD3's critics
-            qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
+        with mixed_precision():
+            if algo == "ddpgfd":
+                nstep = n_step_returns(rb, idx, args.n_step, args.gamma)
+                qf_loss, td_error = ddpgfd_critic_loss(batch, nstep, actor_target, critic, critic_target,
+                                                       args.gamma, args.lambda_n, is_weights)
+            elif algo == "sacfd":
+                alpha = log_alpha.exp().detach()
+                qf_loss = sac_critic_loss(batch, actor, critic, critic_target, alpha, args.gamma)
+            else:  # td3fg, td3, bc-finetune: TD3's critics
+                qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
         critic_opt.zero_grad(set_to_none=True)
         qf_loss.backward()
         critic_opt.step()
@@ -880,24 +886,25 @@ def train(args):
 
         # actor
         critic.requires_grad_(False)  # the actor's gradient flows through Q; the critic's own is not needed
-        if algo == "sacfd":
-            action, log_prob = actor.sample(batch["obs"])
-            alpha = log_alpha.exp().detach()
-            actor_loss = (alpha * log_prob - critic(batch["obs"], action).min(dim=0).values).mean()
-        else:
-            pi = actor(batch["obs"])
-            q1 = critic(batch["obs"], pi, num_critics=1)[0]
-            if algo == "td3fg":
-                # TD3fG part 3: Eq. (9) on replay states, with the Q-filter of Eq. (13) as an ablation
-                with torch.no_grad():
-                    g = generator(batch["obs"])
-                    mask = q_filter_mask(critic(batch["obs"], g, num_critics=1)[0], q1) if args.q_filter else None
-                actor_loss, bc = td3fg_actor_loss(pi, g, q1, w.eps, w.delta, args.q_norm, mask)
-                out["bc_loss"] = bc.detach()
+        with mixed_precision():
+            if algo == "sacfd":
+                action, log_prob = actor.sample(batch["obs"])
+                actor_loss = (alpha * log_prob - critic(batch["obs"], action).min(dim=0).values).mean()
             else:
-                actor_loss = -q1.mean()
-            if algo == "ddpgfd":
-                action_grad = torch.autograd.grad(q1.sum(), pi, retain_graph=True)[0]
+                pi = actor(batch["obs"])
+                q1 = critic(batch["obs"], pi, num_critics=1)[0]
+                if algo == "td3fg":
+                    # TD3fG part 3: Eq. (9) on replay states, with the Q-filter of Eq. (13) as an ablation
+                    with torch.no_grad():
+                        g = generator(batch["obs"])
+                        q1_g = critic(batch["obs"], g, num_critics=1)[0] if args.q_filter else None
+                    mask = q_filter_mask(q1_g, q1.detach()) if args.q_filter else None
+                    actor_loss, bc = td3fg_actor_loss(pi, g, q1, w.eps, w.delta, args.q_norm, mask)
+                    out["bc_loss"] = bc.detach()
+                else:
+                    actor_loss = -q1.mean()
+        if algo == "ddpgfd":
+            action_grad = torch.autograd.grad(q1.sum(), pi, retain_graph=True)[0]
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_opt.step()

@@ -637,13 +637,13 @@ def test_bc_is_the_generator_evaluated(tmp_path):
                                                           ["return_mean"])
 
 
-@pytest.mark.parametrize("algo, steps", [("td3", "8000"), ("sacfd", "5000")])
-def test_td3_and_sac_learn_pendulum(tmp_path, algo, steps):
+@pytest.mark.parametrize("algo, steps, extra", [("td3", "8000", []), ("td3", "8000", ["--bf16"]),
+                                               ("sacfd", "5000", ["--dataset", "none", "--critic-lr", "1e-3"])],
+                         ids=["td3", "td3-bf16", "sac"])
+def test_td3_and_sac_learn_pendulum(tmp_path, algo, steps, extra):
     flags = ["--algo", algo, "--env-id", "Pendulum-v1", "--total-timesteps", steps, "--learning-starts", "1000",
              "--eval-every", steps, "--eval-episodes", "5", "--hidden-sizes", "64", "64", "--batch-size", "128",
-             "--torch-threads", "1", "--runs-dir", str(tmp_path), "--run-name", algo, "--no-save-model"]
-    if algo == "sacfd":
-        flags += ["--dataset", "none", "--critic-lr", "1e-3"]
+             "--torch-threads", "1", "--runs-dir", str(tmp_path), "--run-name", algo, "--no-save-model", *extra]
     td3fg.main(flags)
     final = float(read_csv(tmp_path / algo / "eval.csv")[-1]["return_mean"])
     env = td3fg.make_env("Pendulum-v1")
