@@ -66,6 +66,7 @@ TD3FG_ONLY = ("t1", "t2", "generator_bias", "explore_floor", "q_norm", "bc_floor
               "bc_loss", "generator_noise", "ou_noise", "schedule")
 DDPGFD_ONLY = ("n_step", "lambda_n", "l2", "lambda_actor", "per_alpha", "per_beta", "per_eps", "per_eps_demo")
 TD3_FAMILY_ONLY = ("policy_noise", "noise_clip", "policy_delay")  # TD3's target smoothing and delay
+GENERATOR_ONLY = ("bc_steps", "bc_lr", "bc_batch_size")  # td3fg, bc and bc-finetune train a generator
 WITH_GAUSSIAN_OR_OU = ("td3", "bc-finetune", "ddpgfd")  # methods that explore with --exploration-noise
 # Flags that may differ when a run is resumed: the budget and logging, nothing that changes the method.
 RESUMABLE = ("total_timesteps", "eval_every", "eval_episodes", "log_every", "save_model", "torch_threads",
@@ -195,7 +196,9 @@ def check_args(args, given):
                  or (k in DDPGFD_ONLY and args.algo != "ddpgfd")
                  or (k in TD3_FAMILY_ONLY and args.algo in ("ddpgfd", "sacfd", "bc"))
                  or (k in ("exploration_noise", "gaussian_std") and args.algo not in WITH_GAUSSIAN_OR_OU)
-                 or (k == "pretrain_steps" and args.algo not in ("ddpgfd", "sacfd"))]
+                 or (k == "pretrain_steps" and args.algo not in ("ddpgfd", "sacfd"))
+                 or (k in GENERATOR_ONLY and args.algo not in ("td3fg", "bc", "bc-finetune"))
+                 or (k == "num_demos" and args.algo == "td3")]
     if misplaced:
         raise UserError(f"--algo {args.algo} does not use " + ", ".join(f"--{flag(k)}" for k in misplaced))
     if args.dataset == "none" and args.algo in ("td3fg", "bc", "bc-finetune"):

@@ -27,7 +27,10 @@ TINY = ["--hidden-sizes", "32", "32", "--bc-steps", "50", "--batch-size", "32", 
 
 
 def run(tmp_path, *flags, name="run"):
-    td3fg.main(["--runs-dir", str(tmp_path), "--run-name", name, *TINY, *flags])
+    tiny = TINY
+    if "--algo" in flags and flags[flags.index("--algo") + 1] in ("td3", "ddpgfd", "sacfd"):
+        tiny = [x for x in TINY if x not in ("--bc-steps", "50")]  # no generator to train
+    td3fg.main(["--runs-dir", str(tmp_path), "--run-name", name, *tiny, *flags])
     return tmp_path / name
 
 
@@ -677,8 +680,9 @@ def test_every_ablation_runs(tmp_path, flags):
 @pytest.mark.parametrize("algo", td3fg.ALGOS)
 def test_every_method_runs_on_every_env(tmp_path, env_id, algo):
     extra = ["--pretrain-steps", "5"] if algo in ("ddpgfd", "sacfd") else []
+    extra += [] if algo == "td3" else ["--num-demos", "3"]
     run_dir = run(tmp_path, "--algo", algo, "--env-id", env_id, "--total-timesteps", "150", "--eval-every",
-                  "150", "--learning-starts", "100", "--num-demos", "3", *extra)
+                  "150", "--learning-starts", "100", *extra)
     steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
     assert steps == ([0] if algo == "bc" else [150])
 
@@ -688,6 +692,8 @@ def test_every_method_runs_on_every_env(tmp_path, env_id, algo):
     (["--algo", "sacfd", "--n-step", "5"], "--algo sacfd does not use --n-step"),
     (["--algo", "ddpgfd", "--policy-delay", "3"], "--algo ddpgfd does not use --policy-delay"),
     (["--algo", "td3fg", "--exploration-noise", "ou"], "--algo td3fg does not use --exploration-noise"),
+    (["--algo", "sacfd", "--bc-steps", "10"], "--algo sacfd does not use --bc-steps"),
+    (["--algo", "td3", "--num-demos", "10"], "--algo td3 does not use --num-demos"),
     (["--algo", "td3", "--dataset", "local/hammer/weak-v0"], "--algo td3 uses no demonstrations"),
     (["--dataset", "none"], "--algo td3fg needs demonstrations"),
     (["--t1", "0"], "--t1 must lie in (0, Tmax=1000000]"),
@@ -812,7 +818,6 @@ def test_sweep_runs_the_grid_skips_finished_runs_and_resumes_stopped_ones(tmp_pa
 
 def test_sweep_on_ray_if_installed(tmp_path):
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2)
     try:
         import benchmarks.sweep as sweep
 

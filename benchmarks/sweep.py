@@ -107,7 +107,8 @@ def main(argv=None):
     if args.ray_address:
         import ray
 
-        ray.init(address=args.ray_address)
+        ray.init(address=args.ray_address, ignore_reinit_error=True,
+                 runtime_env={"env_vars": {"PYTHONPATH": str(PROJECT)}})
         remote = ray.remote(num_cpus=args.threads_per_run or 1)(run_one)
         codes = ray.get([remote.remote(run_dir, cmd) for run_dir, cmd in todo])
     else:
