@@ -369,10 +369,14 @@ def test_missing_dataset_error_says_where_it_looked_and_how_to_get_one(capsys):
 
 
 def test_resume_of_a_folder_without_checkpoint(tmp_path, capsys):
+    (tmp_path / "eval.csv").write_text("step\n")
+    before = listing(tmp_path)
     with pytest.raises(SystemExit) as exit_info:
         td3fg.main(["--resume", str(tmp_path)])
     assert exit_info.value.code == 2
-    assert "no checkpoint.pt" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no checkpoint.pt" in err
+    assert listing(tmp_path) == before
 
 
 def test_resume_refuses_changed_flags(tmp_path, capsys):
@@ -664,16 +668,17 @@ def random_episode(env, seed):
     return ret
 
 
-ABLATIONS = [[], ["--q-filter"], ["--demo-replay", "500"], ["--no-bc-loss"], ["--no-generator-noise"],
+ABLATIONS = [[], ["--q-filter"], ["--demo-replay", "300"], ["--no-bc-loss"], ["--no-generator-noise"],
              ["--no-ou-noise"], ["--schedule", "constant"], ["--generator-bias", "mix"], ["--no-q-norm"],
              ["--bc-floor", "0.1", "--explore-floor", "0.1"]]
 
 
+@pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
 @pytest.mark.parametrize("flags", ABLATIONS, ids=lambda f: " ".join(f) or "default")
-def test_every_ablation_runs(tmp_path, flags):
-    run_dir = run(tmp_path, "--env-id", HAMMER, "--total-timesteps", "300", "--eval-every", "300",
-                  "--learning-starts", "100", *flags)
-    assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [300]
+def test_every_ablation_runs_on_every_env(tmp_path, flags, env_id):
+    run_dir = run(tmp_path, "--env-id", env_id, "--total-timesteps", "150", "--eval-every", "150",
+                  "--learning-starts", "100", "--num-demos", "5", *flags)
+    assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [150]
 
 
 @pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
