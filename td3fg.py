@@ -11,8 +11,10 @@ Demonstrations". The method, in the order this file follows it:
 
     python td3fg.py --env-id AdroitHandHammer-v1
 
-Sections marked "TD3fG:" are the three parts of the method a research variant would change; the rest is
-plain TD3 and plumbing.
+Comments marked "TD3fG part 1/2/3" are the three parts of the method (generator, exploration noise, scheduled
+actor loss): where a research variant plugs in. The paper's baselines (Section VI: --algo td3, bc,
+bc-finetune, ddpgfd, sacfd) and ablations (Section VII: --q-filter, --demo-replay, --no-bc-loss, ...) are
+flags of the same loop in train(), each a visible branch; the rest is plain TD3 and plumbing.
 """
 
 import argparse
