@@ -915,6 +915,8 @@ def train(args):
         actor_opt.step()
         critic.requires_grad_(True)
         out.update(actor_loss=actor_loss.detach())
+        if algo != "sacfd":
+            out.update(q1=q1.detach().mean())  # the critic's value of the policy: watch it for overestimation
         if algo == "sacfd":
             a_loss = sac_alpha_loss(log_alpha, log_prob, target_entropy)
             alpha_opt.zero_grad(set_to_none=True)
