@@ -6,7 +6,8 @@ Run folders are named <env>__<config>__s<seed> (as benchmarks/sweep.py names the
 <env>__<config> form a group. For each env, writes <out>/<env>.png: eval return and success rate vs env steps,
 the mean over seeds with a 95% bootstrap band. Prints a markdown table per group: the final eval, the mean of
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
-interquartile mean (IQM) of the final returns over seeds and the generator's own score.
+interquartile mean (IQM) of the final returns over seeds and the generator's own score. Then, per td3fg run,
+the BC distance and the critic's mean Q1 at its best and at its last eval, read from its stdout.log.
 """
 
 import argparse
@@ -96,6 +97,29 @@ def table(groups):
     return "\n".join(lines)
 
 
+EVAL_LINE = re.compile(r"step\s+(\d+) .*return\s+(-?[\d.]+) .*success\s+(\d+)%.*\| (qf_loss.*)$")
+
+
+def losses_table(roots):
+    """Per run, from the eval lines of its stdout.log: the BC distance ||G(s) - pi(s)||^2 and the critic's
+    mean Q1(s, pi(s)) on replay states at the best eval and at the last one (td3fg runs only)."""
+    lines = ["| run | best eval: step, return, success | last eval | BC distance at best -> last | "
+             "mean Q1 at best -> last |", "|---|---|---|---|---|"]
+    for root in roots:
+        for log in sorted(Path(root).glob("*/stdout.log")):
+            rows = []
+            for m in filter(None, map(EVAL_LINE.match, log.read_text().splitlines())):
+                losses = dict(zip(m[4].split()[::2], map(float, m[4].split()[1::2])))
+                if "bc_loss" in losses:
+                    rows.append((int(m[1]), float(m[2]), int(m[3]), losses["bc_loss"], losses.get("q1")))
+            if rows:
+                best, last = max(rows, key=lambda r: r[1]), rows[-1]
+                q = lambda r: "–" if r[4] is None else f"{r[4]:.0f}"
+                lines.append(f"| {log.parent.name} | {best[0] // 1000}k, {best[1]:.0f}, {best[2]}% | {last[1]:.0f}, "
+                             f"{last[2]}% | {best[3]:.3g} -> {last[3]:.3g} | {q(best)} -> {q(last)} |")
+    return "\n".join(lines)
+
+
 def band(curves):
     """Mean and 95% bootstrap band at each step, over the curves (seeds)."""
     curves = np.asarray(curves, dtype=float)
@@ -148,6 +172,8 @@ def main(argv=None):
     for path in plot(groups, args.out):
         print(f"wrote {path}")
     print(table(groups))
+    print()
+    print(losses_table(args.roots))
 
 
 if __name__ == "__main__":
