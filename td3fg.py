@@ -915,8 +915,6 @@ def train(args):
         actor_opt.step()
         critic.requires_grad_(True)
         out.update(actor_loss=actor_loss.detach())
-        if algo != "sacfd":
-            out.update(q1=q1.detach().mean())  # the critic's value of the policy: watch it for overestimation
         if algo == "sacfd":
             a_loss = sac_alpha_loss(log_alpha, log_prob, target_entropy)
             alpha_opt.zero_grad(set_to_none=True)
@@ -924,6 +922,7 @@ def train(args):
             alpha_opt.step()
             out.update(alpha=log_alpha.detach().exp()[0])
         else:
+            out.update(q1=q1.detach().mean())  # the critic's value of the policy: watch it for overestimation
             soft_update(actor_target, actor, args.tau)
         if algo == "ddpgfd":
             rb.priorities[idx] = ddpgfd_priorities(td_error, action_grad, (idx < rb.num_fixed).float(),
