@@ -55,15 +55,20 @@ def dataset_stats(dataset):
             "normalized": td3fg.normalized_score(float(returns.mean()), ref), "returns": returns}
 
 
+def refuse_existing(out_id, overwrite):
+    """Checked before any long download or rollout, and again just before writing."""
+    if (td3fg.data_root() / out_id).exists() and not overwrite:
+        raise UserError(f"{out_id!r} already exists under {td3fg.data_root()}; pass --overwrite to replace it")
+
+
 def write_dataset(out_id, buffers, overwrite, **create_kwargs):
     """Write episode buffers as the Minari dataset `out_id` under the data root, all or nothing: the dataset
     is built in a temporary root and moved into place only once complete."""
     import minari
 
+    refuse_existing(out_id, overwrite)
     root = td3fg.data_root()
     target = root / out_id
-    if target.exists() and not overwrite:
-        raise UserError(f"{out_id!r} already exists under {root}; pass --overwrite to replace it")
     root.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=root, prefix=".demos-") as tmp:
         os.environ["MINARI_DATASETS_PATH"] = tmp
@@ -182,8 +187,7 @@ def cmd_download(args):
     instead = SHIPPED_FOR.get(task)
     hint = f"; use the shipped {instead!r} instead (td3fg.py --dataset {instead})" if instead else \
         f"; shipped datasets: {', '.join(SHIPPED_FOR.values())}"
-    if (td3fg.data_root() / args.out).exists() and not args.overwrite:
-        raise UserError(f"{args.out!r} already exists under {td3fg.data_root()}; pass --overwrite to replace it")
+    refuse_existing(args.out, args.overwrite)
     if not hub_reachable():
         raise UserError(f"cannot reach the Minari hub to download {args.remote_id!r} (no network){hint}")
     root = td3fg.data_root()
@@ -255,8 +259,7 @@ def load_actor(checkpoint, env_id):
 def cmd_collect(args):
     if args.episodes <= 0:
         raise UserError(f"--episodes must be positive, got {args.episodes}")
-    if (td3fg.data_root() / args.out).exists() and not args.overwrite:
-        raise UserError(f"{args.out!r} already exists under {td3fg.data_root()}; pass --overwrite to replace it")
+    refuse_existing(args.out, args.overwrite)
     actor, env = load_actor(args.checkpoint, args.env_id)
     rng = np.random.default_rng(args.seed)
     buffers = [rollout(actor, env, args.seed + i, args.noise, rng) for i in range(args.episodes)]
