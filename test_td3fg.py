@@ -351,6 +351,20 @@ def stop_at_first_checkpoint(argv):
     (["--env-id", DOOR, "--dataset", "local/hammer/weak-v0"], "has observation shape (46,) but"),
     (["--num-demos", "101"], "--num-demos 101 is more than the 100 episodes"),
     (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+    # conflicting method flags and values out of range
+    (["--algo", "td3", "--q-filter"], "--algo td3 does not use --q-filter"),
+    (["--algo", "sacfd", "--n-step", "5"], "--algo sacfd does not use --n-step"),
+    (["--algo", "ddpgfd", "--policy-delay", "3"], "--algo ddpgfd does not use --policy-delay"),
+    (["--algo", "td3fg", "--exploration-noise", "ou"], "--algo td3fg does not use --exploration-noise"),
+    (["--algo", "sacfd", "--bc-steps", "10"], "--algo sacfd does not use --bc-steps"),
+    (["--algo", "td3", "--num-demos", "10"], "--algo td3 does not use --num-demos"),
+    (["--algo", "td3", "--dataset", "local/hammer/weak-v0"], "--algo td3 uses no demonstrations"),
+    (["--dataset", "none"], "--algo td3fg needs demonstrations"),
+    (["--t1", "0"], "--t1 must lie in (0, Tmax=1000000]"),
+    (["--t2", "2000000"], "--t2 must lie in (0, Tmax=1000000]"),
+    (["--num-demos", "0"], "--num-demos must be positive"),
+    (["--num-demos", "-3"], "--num-demos must be positive"),
+    (["--demo-replay", "30000"], "--demo-replay 30000 is more than the 20000 demo transitions"),
 ])
 def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as exit_info:
@@ -690,30 +704,6 @@ def test_every_method_runs_on_every_env(tmp_path, env_id, algo):
                   "150", "--learning-starts", "100", *extra)
     steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
     assert steps == ([0] if algo == "bc" else [150])
-
-
-@pytest.mark.parametrize("flags, message", [
-    (["--algo", "td3", "--q-filter"], "--algo td3 does not use --q-filter"),
-    (["--algo", "sacfd", "--n-step", "5"], "--algo sacfd does not use --n-step"),
-    (["--algo", "ddpgfd", "--policy-delay", "3"], "--algo ddpgfd does not use --policy-delay"),
-    (["--algo", "td3fg", "--exploration-noise", "ou"], "--algo td3fg does not use --exploration-noise"),
-    (["--algo", "sacfd", "--bc-steps", "10"], "--algo sacfd does not use --bc-steps"),
-    (["--algo", "td3", "--num-demos", "10"], "--algo td3 does not use --num-demos"),
-    (["--algo", "td3", "--dataset", "local/hammer/weak-v0"], "--algo td3 uses no demonstrations"),
-    (["--dataset", "none"], "--algo td3fg needs demonstrations"),
-    (["--t1", "0"], "--t1 must lie in (0, Tmax=1000000]"),
-    (["--t2", "2000000"], "--t2 must lie in (0, Tmax=1000000]"),
-    (["--num-demos", "0"], "--num-demos must be positive"),
-    (["--num-demos", "-3"], "--num-demos must be positive"),
-    (["--demo-replay", "30000"], "--demo-replay 30000 is more than the 20000 demo transitions"),
-])
-def test_conflicting_or_bad_flags_give_one_line_error(tmp_path, capsys, flags, message):
-    with pytest.raises(SystemExit) as exit_info:
-        td3fg.main(["--runs-dir", str(tmp_path / "runs"), *flags])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
-    assert not (tmp_path / "runs").exists()
 
 
 # --- robustness: resume, corrupt checkpoints, kills, non-finite losses -------------------------------------------
