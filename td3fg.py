@@ -98,7 +98,8 @@ def make_parser():
     add("--torch-threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     add("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     add("--bf16", action="store_true",
-        help="updates with bfloat16 matmuls (torch.autocast): faster on CPUs with AMX, different numerics")
+        help="matmuls with bfloat16 inputs and fp32 accumulation (oneDNN, CPU): faster on CPUs with AMX, "
+             "different numerics")
     # demonstrations and the generator
     add("--dataset", default=None,
         help="Minari dataset id (default: the shipped one for --env-id; 'none': no demos, for td3/ddpgfd/sacfd)")
@@ -207,6 +208,8 @@ def check_args(args, given):
         raise UserError(f"--algo {args.algo} needs demonstrations; drop --dataset none")
     if args.algo == "td3" and "dataset" in given and args.dataset != "none":
         raise UserError("--algo td3 uses no demonstrations; drop --dataset")
+    if args.bf16 and (args.device != "cpu" or not torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+        raise UserError("--bf16 needs --device cpu on a CPU with bfloat16 support in oneDNN (AVX-512 or AMX)")
     if args.eval_every > args.total_timesteps:
         print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
               f"{args.total_timesteps} steps; evaluating at the end only", file=sys.stderr)
@@ -342,7 +345,7 @@ def load_demos(dataset_id, num_demos, seed, env):
         raise UserError(f"--num-demos {num_demos} is more than the {dataset.total_episodes} episodes "
                         f"of {dataset_id!r}")
     episode_ids = subsample_episodes(dataset.episode_indices, num_demos, seed)
-    parts = {k: [] for k in ReplayBuffer.FIELDS}
+    parts = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminations", "ends")}
     returns = []
     for episode in dataset.iterate_episodes(episode_ids):
         parts["obs"].append(episode.observations[:-1])
@@ -374,7 +377,7 @@ def mlp(sizes):
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
         layers.append(nn.Linear(n_in, n_out))
         if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
@@ -388,7 +391,7 @@ class Actor(nn.Module):
         self.register_buffer("action_bias", torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, obs):
-        return torch.tanh(self.net(obs).float()) * self.action_scale + self.action_bias
+        return torch.tanh(self.net(obs)) * self.action_scale + self.action_bias
 
 
 class GaussianActor(nn.Module):
@@ -399,19 +402,19 @@ class GaussianActor(nn.Module):
 
     def __init__(self, obs_dim, act_dim, hidden_sizes, low, high):
         super().__init__()
-        self.trunk = nn.Sequential(mlp([obs_dim, *hidden_sizes]), nn.ReLU())
+        self.trunk = nn.Sequential(mlp([obs_dim, *hidden_sizes]), nn.ReLU(inplace=True))
         self.mean = nn.Linear(hidden_sizes[-1], act_dim)
         self.log_std = nn.Linear(hidden_sizes[-1], act_dim)
         self.register_buffer("action_scale", torch.as_tensor((high - low) / 2.0, dtype=torch.float32))
         self.register_buffer("action_bias", torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, obs):
-        return torch.tanh(self.mean(self.trunk(obs)).float()) * self.action_scale + self.action_bias
+        return torch.tanh(self.mean(self.trunk(obs))) * self.action_scale + self.action_bias
 
     def sample(self, obs):
         """A reparameterised action and its log-probability under the squashed Gaussian."""
         h = self.trunk(obs)
-        mean, log_std = self.mean(h).float(), torch.tanh(self.log_std(h).float())
+        mean, log_std = self.mean(h), torch.tanh(self.log_std(h))
         log_std = self.LOG_STD_MIN + 0.5 * (self.LOG_STD_MAX - self.LOG_STD_MIN) * (log_std + 1)
         normal = torch.distributions.Normal(mean, log_std.exp())
         x = normal.rsample()
@@ -436,13 +439,15 @@ class TwinCritic(nn.Module):
 
     def forward(self, obs, action, num_critics=None):
         """Q-values of shape (num_critics, batch); num_critics=1 gives Q1 alone (the actor's loss)."""
-        k = num_critics or len(self.weights[0])
-        x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(k, -1, -1)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b[:k], x, w[:k])
-            if i < len(self.weights) - 1:
-                x = torch.relu(x)
-        return x.squeeze(-1).float()
+        layers = list(zip(self.weights, self.biases))
+        if num_critics is not None:  # the first critics' slice of the stack (a full slice would cost a copy
+            layers = [(w[:num_critics], b[:num_critics]) for w, b in layers]  # of its gradient)
+        x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(len(layers[0][0]), -1, -1)
+        for i, (w, b) in enumerate(layers):
+            x = torch.baddbmm(b, x, w)
+            if i < len(layers) - 1:
+                x = torch.relu_(x)
+        return x.squeeze(-1)
 
 
 def soft_update(target, online, tau):
@@ -452,31 +457,44 @@ def soft_update(target, online, tau):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Replay buffer: preallocated tensors, so a batch is one indexing op, with no numpy-to-torch copy. Demo
-# transitions given as `fixed` stay in the first slots for ever; new data wraps around behind them.
+# Replay buffer: one preallocated tensor, a row per transition, so that a batch is one index_select (no
+# numpy-to-torch copy, no per-field gather); `data` holds named column views of it. Demo transitions given
+# as `fixed` stay in the first rows for ever; new data wraps around behind them.
 # ---------------------------------------------------------------------------------------------------------
 class ReplayBuffer:
-    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations", "ends")
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations", "ends", "generator_actions")
 
     def __init__(self, capacity, obs_dim, act_dim, device, fixed=None, prioritized=False):
         num_fixed = 0 if fixed is None else len(fixed["obs"])
         if num_fixed >= capacity:
             raise UserError(f"--buffer-size {capacity} leaves no room beside {num_fixed} demo transitions")
-        shapes = {"obs": (obs_dim,), "actions": (act_dim,), "next_obs": (obs_dim,)}
-        self.data = {k: torch.zeros((capacity, *shapes.get(k, ())), dtype=torch.float32, device=device)
-                     for k in self.FIELDS}
+        # G(s) is stored beside s: G is fixed after behaviour cloning, so Eq. (9)'s target for a replay state
+        # is computed once, when acting (Eq. 7 needs it there anyway), not in every actor update
+        self.widths = {"obs": obs_dim, "actions": act_dim, "next_obs": obs_dim, "generator_actions": act_dim}
+        self.storage = torch.zeros((capacity, sum(self.widths.get(k, 1) for k in self.FIELDS)), device=device)
+        self.data = self.columns(self.storage)
         self.capacity, self.num_fixed, self.pos, self.size = capacity, num_fixed, num_fixed, num_fixed
         for k in self.FIELDS if num_fixed else ():
-            self.data[k][:num_fixed] = torch.as_tensor(fixed[k], dtype=torch.float32)
+            if k in fixed:  # the demos' generator_actions are filled in once G is trained
+                self.data[k][:num_fixed] = torch.as_tensor(fixed[k], dtype=torch.float32)
         # prioritized replay (DDPGfD): new transitions enter with the largest priority seen so far
         self.priorities = torch.ones(capacity, device=device) if prioritized else None
 
-    def add(self, obs, action, reward, next_obs, terminated, truncated):
+    def columns(self, rows):
+        """Named views of a block of rows: (n, width) for vectors, (n,) for scalars."""
+        out, start = {}, 0
+        for k in self.FIELDS:
+            width = self.widths.get(k, 1)
+            out[k] = rows[:, start:start + width] if k in self.widths else rows[:, start]
+            start += width
+        return out
+
+    def add(self, obs, action, reward, next_obs, terminated, truncated, generator_action=0.0):
         # `next_obs` is the real final observation when the episode ended; `terminated` (not truncated)
         # is what stops bootstrapping: a time limit is not a property of the MDP. `ends` marks both.
-        row = (obs, action, reward, next_obs, terminated, terminated or truncated)
-        for key, value in zip(self.FIELDS, row):
-            self.data[key][self.pos] = torch.as_tensor(value, dtype=torch.float32)
+        row = np.concatenate([obs, action, [reward], next_obs, [terminated, terminated or truncated],
+                              np.broadcast_to(generator_action, np.shape(action))])
+        self.storage[self.pos] = torch.from_numpy(row.astype(np.float32))
         if self.priorities is not None:
             self.priorities[self.pos] = self.priorities[: self.size].max() if self.size else 1.0
         self.pos = self.pos + 1 if self.pos + 1 < self.capacity else self.num_fixed
@@ -496,7 +514,7 @@ class ReplayBuffer:
         return idx, self.get(idx), weights / weights.max()
 
     def get(self, idx):
-        return {k: v[idx] for k, v in self.data.items()}
+        return self.columns(self.storage.index_select(0, idx))
 
     def following(self, idx):
         """The slot of the transition stored after each index (agent data wraps behind the demos)."""
@@ -859,29 +877,26 @@ def train(args):
     # replay: DDPGfD and SACfD keep all demos for ever, the demo-replay ablation N of them
     fixed = None
     if demos is not None and algo in ("ddpgfd", "sacfd"):
-        fixed = {k: demos[k] for k in ReplayBuffer.FIELDS}
+        fixed = {k: v for k, v in demos.items() if k in ReplayBuffer.FIELDS}
     elif demos is not None and args.demo_replay > 0:
         pick = np.sort(np.random.default_rng(args.seed).choice(len(demos["obs"]), args.demo_replay, replace=False))
-        fixed = {k: demos[k][pick] for k in ReplayBuffer.FIELDS}
+        fixed = {k: v[pick] for k, v in demos.items() if k in ReplayBuffer.FIELDS}
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, fixed, prioritized=algo == "ddpgfd")
-    # --bf16: the networks' matmuls in bfloat16 (AMX on recent x86 CPUs), their outputs and all losses in fp32
-    mixed_precision = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
 
     def learn(global_step, w):
         """One gradient step of the method's critic and, on its schedule, of its actor."""
         idx, batch, is_weights = rb.sample(args.batch_size, sample_rng, args.per_alpha, args.per_beta)
         out = {}
         # critic
-        with mixed_precision():
-            if algo == "ddpgfd":
-                nstep = n_step_returns(rb, idx, args.n_step, args.gamma)
-                qf_loss, td_error = ddpgfd_critic_loss(batch, nstep, actor_target, critic, critic_target,
-                                                       args.gamma, args.lambda_n, is_weights)
-            elif algo == "sacfd":
-                alpha = log_alpha.exp().detach()
-                qf_loss = sac_critic_loss(batch, actor, critic, critic_target, alpha, args.gamma)
-            else:  # td3fg, td3, bc-finetune: TD3's critics
-                qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
+        if algo == "ddpgfd":
+            nstep = n_step_returns(rb, idx, args.n_step, args.gamma)
+            qf_loss, td_error = ddpgfd_critic_loss(batch, nstep, actor_target, critic, critic_target,
+                                                   args.gamma, args.lambda_n, is_weights)
+        elif algo == "sacfd":
+            alpha = log_alpha.exp().detach()
+            qf_loss = sac_critic_loss(batch, actor, critic, critic_target, alpha, args.gamma)
+        else:  # td3fg, td3, bc-finetune: TD3's critics
+            qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
         critic_opt.zero_grad(set_to_none=True)
         qf_loss.backward()
         critic_opt.step()
@@ -891,23 +906,22 @@ def train(args):
 
         # actor
         critic.requires_grad_(False)  # the actor's gradient flows through Q; the critic's own is not needed
-        with mixed_precision():
-            if algo == "sacfd":
-                action, log_prob = actor.sample(batch["obs"])
-                actor_loss = (alpha * log_prob - critic(batch["obs"], action).min(dim=0).values).mean()
+        if algo == "sacfd":
+            action, log_prob = actor.sample(batch["obs"])
+            actor_loss = (alpha * log_prob - critic(batch["obs"], action).min(dim=0).values).mean()
+        else:
+            pi = actor(batch["obs"])
+            q1 = critic(batch["obs"], pi, num_critics=1)[0]
+            if algo == "td3fg":
+                # TD3fG part 3: Eq. (9) on replay states, with the Q-filter of Eq. (13) as an ablation
+                g = batch["generator_actions"]  # G(s), stored when s was visited
+                with torch.no_grad():
+                    q1_g = critic(batch["obs"], g, num_critics=1)[0] if args.q_filter else None
+                mask = q_filter_mask(q1_g, q1.detach()) if args.q_filter else None
+                actor_loss, bc = td3fg_actor_loss(pi, g, q1, w.eps, w.delta, args.q_norm, mask)
+                out["bc_loss"] = bc.detach()
             else:
-                pi = actor(batch["obs"])
-                q1 = critic(batch["obs"], pi, num_critics=1)[0]
-                if algo == "td3fg":
-                    # TD3fG part 3: Eq. (9) on replay states, with the Q-filter of Eq. (13) as an ablation
-                    with torch.no_grad():
-                        g = generator(batch["obs"])
-                        q1_g = critic(batch["obs"], g, num_critics=1)[0] if args.q_filter else None
-                    mask = q_filter_mask(q1_g, q1.detach()) if args.q_filter else None
-                    actor_loss, bc = td3fg_actor_loss(pi, g, q1, w.eps, w.delta, args.q_norm, mask)
-                    out["bc_loss"] = bc.detach()
-                else:
-                    actor_loss = -q1.mean()
+                actor_loss = -q1.mean()
         if algo == "ddpgfd":
             action_grad = torch.autograd.grad(q1.sum(), pi, retain_graph=True)[0]
         actor_opt.zero_grad(set_to_none=True)
@@ -973,6 +987,9 @@ def train(args):
                 return run_dir
             if algo == "bc-finetune":  # the actor starts as the generator, then plain TD3
                 actor.load_state_dict(generator.state_dict())
+            if algo == "td3fg" and rb.num_fixed:  # --demo-replay: the demo rows' G(s), now that G is trained
+                with torch.no_grad():
+                    rb.data["generator_actions"][: rb.num_fixed] = generator(rb.data["obs"][: rb.num_fixed])
         actor_target.load_state_dict(actor.state_dict())
         critic_target.load_state_dict(critic.state_dict())
         if fixed is not None and algo in ("ddpgfd", "sacfd"):
@@ -999,6 +1016,7 @@ def train(args):
         # act
         if algo == "td3fg" or args.exploration_noise == "ou":
             noise = ou_step(noise, np_rng, args.ou_theta, args.ou_mu, args.ou_sigma, args.ou_dt)
+        g_action = 0.0  # G(s), kept in the replay buffer for Eq. (9) (TD3fG only)
         if random_warmup and global_step < args.learning_starts:
             action = env.action_space.sample()
         elif algo == "sacfd":
@@ -1008,7 +1026,7 @@ def train(args):
             with torch.inference_mode():
                 obs_t = as_tensor(obs)
                 pi_action = actor(obs_t).cpu().numpy()
-                g_action = generator(obs_t).cpu().numpy() if algo == "td3fg" and w.beta > 0 else 0.0
+                g_action = generator(obs_t).cpu().numpy() if algo == "td3fg" else 0.0
             if algo == "td3fg":
                 # TD3fG part 2: Eq. (7), the OU noise and the generator's action as a decaying bias
                 action = exploration_action(pi_action, noise, g_action, w, low, high, args.generator_bias)
@@ -1018,7 +1036,7 @@ def train(args):
                 action = np.clip(pi_action + noise * (high - low) / 2.0, low, high)
 
         next_obs, reward, terminated, truncated, info = env.step(action)
-        rb.add(obs, action, reward, next_obs, terminated, truncated)
+        rb.add(obs, action, reward, next_obs, terminated, truncated, g_action)
         obs = next_obs
         episode["return"] += float(reward)
         episode["length"] += 1
@@ -1083,6 +1101,23 @@ def check_finite(losses, step, run_dir):
                         f"(lower the learning rates, or check the rewards)")
 
 
+@contextlib.contextmanager
+def cpu_numerics(bf16):
+    """Denormal floats (below 1.2e-38) are flushed to zero: on x86 they cost a hundred times a normal float,
+    and tiny gradients and Adam moments make them. With --bf16, every fp32 matmul, forward and backward, of
+    every network rounds its inputs to bfloat16 and accumulates in fp32, in oneDNN (AMX tiles where the CPU
+    has them); all else stays fp32. Like TF32 on a GPU, and cheaper than torch.autocast: no casts, no bf16
+    activations. Both are torch-global settings, restored afterwards."""
+    before = torch.backends.mkldnn.matmul.fp32_precision
+    torch.set_flush_denormal(True)
+    torch.backends.mkldnn.matmul.fp32_precision = "bf16" if bf16 else before
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.matmul.fp32_precision = before
+        torch.set_flush_denormal(False)  # torch's default; it has no getter
+
+
 def main(argv=None):
     parser = make_parser()
     argv = sys.argv[1:] if argv is None else argv
@@ -1092,7 +1127,8 @@ def main(argv=None):
         if args.resume:
             args = resume_args(parser, args, args.resume)
         check_args(args, given)
-        train(args)
+        with cpu_numerics(args.bf16):
+            train(args)
     except UserError as e:
         print(f"td3fg.py: error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -252,6 +252,24 @@ def test_twin_critic_equals_two_separate_critics():
     assert not torch.equal(q[0], q[1])  # independently initialised
 
 
+def test_twin_critic_gradients_equal_those_of_two_separate_critics():
+    torch.manual_seed(0)
+    critic = td3fg.TwinCritic(4, 2, [16, 16])
+    obs, act, y = torch.randn(8, 4), torch.randn(8, 2), torch.randn(2, 8)
+    (critic(obs, act) - y).pow(2).mean(dim=1).sum().backward()  # as critic_loss
+    for i in range(2):
+        layers = [(w[i].detach().clone().requires_grad_(), b[i].detach().clone().requires_grad_())
+                  for w, b in zip(critic.weights, critic.biases)]
+        x = torch.cat([obs, act], -1)
+        for j, (w, b) in enumerate(layers):
+            x = x @ w + b
+            x = torch.relu(x) if j < 2 else x
+        (x.squeeze(-1) - y[i]).pow(2).mean().backward()
+        for (w, b), w_twin, b_twin in zip(layers, critic.weights, critic.biases):
+            torch.testing.assert_close(w_twin.grad[i], w.grad)
+            torch.testing.assert_close(b_twin.grad[i], b.grad)
+
+
 def test_replay_buffer_wraps_and_returns_what_was_stored():
     rb = td3fg.ReplayBuffer(3, 2, 1, "cpu")
     for i in range(5):
@@ -261,6 +279,25 @@ def test_replay_buffer_wraps_and_returns_what_was_stored():
     np.testing.assert_array_equal(batch["rewards"].numpy(), [3.0, 4.0, 2.0])
     np.testing.assert_array_equal(batch["terminations"].numpy(), [0.0, 1.0, 0.0])
     np.testing.assert_array_equal(batch["next_obs"][:, 0].numpy(), [4.0, 5.0, 3.0])
+
+
+def test_tensor_buffer_samples_what_a_numpy_buffer_holds_at_the_same_indices():
+    rng = np.random.default_rng(0)
+    rb, ref = td3fg.ReplayBuffer(50, 3, 2, "cpu"), {k: [] for k in td3fg.ReplayBuffer.FIELDS}
+    for i in range(50):
+        row = dict(obs=rng.normal(size=3), actions=rng.normal(size=2), rewards=rng.normal(),
+                   next_obs=rng.normal(size=3), terminations=float(i % 7 == 0), ends=float(i % 7 == 0),
+                   generator_actions=rng.normal(size=2))
+        rb.add(row["obs"], row["actions"], row["rewards"], row["next_obs"], bool(row["terminations"]), False,
+               row["generator_actions"])
+        for k, v in row.items():
+            ref[k].append(v)
+    idx = torch.randint(0, 50, (64,), generator=torch.Generator().manual_seed(0))
+    _, batch, _ = rb.sample(64, torch.Generator().manual_seed(0))
+    for k in td3fg.ReplayBuffer.FIELDS:
+        expected = np.asarray(ref[k], dtype=np.float32)[idx.numpy()]
+        np.testing.assert_array_equal(batch[k].numpy(), expected, err_msg=k)
+        np.testing.assert_array_equal(rb.get(idx)[k].numpy(), expected, err_msg=k)
 
 
 # --- real runs --------------------------------------------------------------------------------------------------
@@ -291,6 +328,27 @@ def test_replay_stores_real_final_obs_and_termination_not_truncation(tmp_path):
             ends = (~continues).nonzero().flatten()
             assert len(ends) > 0 and rb["terminations"][ends].all()  # every reset followed a fall
             assert rb["terminations"].sum() == len(ends) + rb["terminations"][-1]
+
+
+def test_buffer_keeps_the_generators_action_for_every_state_demos_included(tmp_path):
+    run_dir = run(tmp_path, "--env-id", HAMMER, "--total-timesteps", "300", "--eval-every", "300",
+                  "--demo-replay", "50", "--learning-starts", "100")
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    env = td3fg.make_env(HAMMER)
+    generator = td3fg.Actor(46, 26, [32, 32], env.action_space.low, env.action_space.high)
+    generator.load_state_dict(ckpt["generator"])
+    data = ckpt["replay_buffer"]["data"]
+    assert len(data["obs"]) == 350  # 50 demo rows, then 300 agent rows
+    with torch.no_grad():
+        torch.testing.assert_close(data["generator_actions"], generator(data["obs"]), rtol=0, atol=1e-5)
+
+
+def test_bf16_and_denormal_settings_are_restored_after_a_run(tmp_path):
+    run(tmp_path, "--env-id", "Pendulum-v1", "--algo", "td3", "--total-timesteps", "50", "--bf16", "--no-save-model",
+        "--hidden-sizes", "8", "8")
+    assert torch.backends.mkldnn.matmul.fp32_precision == "none"
+    tiny = torch.tensor([1e-40])
+    assert (tiny * 1.0).item() != 0.0  # denormals are no longer flushed
 
 
 def test_same_seed_gives_same_losses_and_returns(tmp_path):

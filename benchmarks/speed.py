@@ -6,10 +6,10 @@
 (a) `reference`: TD3 written the plain CleanRL way, here in this file: two separate critic nn.Modules, an
     actor, two optimizers, a numpy replay buffer turned into tensors for every batch, `.item()` of the losses
     after every update. (b) `td3fg.py`: the script's own loop (`td3fg.main`), TD3fG losses, with its
-    defaults, and (c) `td3fg.py --bf16`. All with the same network sizes, batch, env, torch threads and
-    number of steps, one critic update per env step from the first step, in alternating repeats. Prints env
-    steps/s (= critic updates/s) of each, the ratios b/a and c/a with their spread over the repeats, and an
-    estimate of hours per 1M steps on each of the five envs.
+    defaults, and (c) `td3fg.py --bf16` (matmuls with bfloat16 inputs). All with the same network sizes,
+    batch, env, torch threads and number of steps, one critic update per env step from the first step, in
+    alternating repeats. Prints env steps/s (= critic updates/s) of each, the ratios b/a and c/a with their
+    spread over the repeats, and an estimate of hours per 1M steps on each of the five envs.
 """
 
 import argparse
