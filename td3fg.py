@@ -98,8 +98,8 @@ def make_parser():
     add("--torch-threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     add("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     add("--bf16", action="store_true",
-        help="matmuls with bfloat16 inputs and fp32 accumulation (oneDNN, CPU): faster on CPUs with AMX, "
-             "different numerics")
+        help="the updates' matmuls with bfloat16 inputs and fp32 accumulation (oneDNN, CPU): faster on CPUs "
+             "with AMX, different numerics")
     # demonstrations and the generator
     add("--dataset", default=None,
         help="Minari dataset id (default: the shipped one for --env-id; 'none': no demos, for td3/ddpgfd/sacfd)")
@@ -803,6 +803,31 @@ def args_differ(a, b):
 # ---------------------------------------------------------------------------------------------------------
 # Training: one loop for every method; the differences are the marked branches
 # ---------------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def bf16_matmuls(enabled):
+    """--bf16, around each update: every fp32 matmul, forward and backward, rounds its inputs to bfloat16 and
+    accumulates in fp32, in oneDNN (AMX tiles where the CPU has them); all else stays fp32. Like TF32 on a
+    GPU, and cheaper than torch.autocast: no casts, no bf16 activations. Acting on one state stays fp32,
+    where it is faster."""
+    before = torch.backends.mkldnn.matmul.fp32_precision
+    torch.backends.mkldnn.matmul.fp32_precision = "bf16" if enabled else before
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.matmul.fp32_precision = before
+
+
+@contextlib.contextmanager
+def flushed_denormals():
+    """Floats below 1.2e-38 become zero: on x86 a denormal costs a hundred times a normal float, and tiny
+    gradients and Adam moments make them. A torch-global setting, restored to torch's default afterwards."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def train(args):
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
@@ -995,7 +1020,8 @@ def train(args):
         if fixed is not None and algo in ("ddpgfd", "sacfd"):
             # "they pre-train the model and store the demonstrations in the replay buffer"
             for i in range(args.pretrain_steps):
-                pretrain_losses = learn(i, None)
+                with bf16_matmuls(args.bf16):
+                    pretrain_losses = learn(i, None)
             if args.pretrain_steps:
                 print(f"pretrained on {rb.num_fixed} demo transitions for {args.pretrain_steps} updates: "
                       + " ".join(f"{k} {v.item():.3g}" for k, v in pretrain_losses.items()))
@@ -1048,7 +1074,8 @@ def train(args):
             episode = {"return": 0.0, "length": 0}
 
         if global_step >= args.learning_starts:
-            losses.update(learn(global_step, w))
+            with bf16_matmuls(args.bf16):
+                losses.update(learn(global_step, w))
 
         step = global_step + 1
         is_eval = step % args.eval_every == 0 or step == args.total_timesteps
@@ -1101,23 +1128,6 @@ def check_finite(losses, step, run_dir):
                         f"(lower the learning rates, or check the rewards)")
 
 
-@contextlib.contextmanager
-def cpu_numerics(bf16):
-    """Denormal floats (below 1.2e-38) are flushed to zero: on x86 they cost a hundred times a normal float,
-    and tiny gradients and Adam moments make them. With --bf16, every fp32 matmul, forward and backward, of
-    every network rounds its inputs to bfloat16 and accumulates in fp32, in oneDNN (AMX tiles where the CPU
-    has them); all else stays fp32. Like TF32 on a GPU, and cheaper than torch.autocast: no casts, no bf16
-    activations. Both are torch-global settings, restored afterwards."""
-    before = torch.backends.mkldnn.matmul.fp32_precision
-    torch.set_flush_denormal(True)
-    torch.backends.mkldnn.matmul.fp32_precision = "bf16" if bf16 else before
-    try:
-        yield
-    finally:
-        torch.backends.mkldnn.matmul.fp32_precision = before
-        torch.set_flush_denormal(False)  # torch's default; it has no getter
-
-
 def main(argv=None):
     parser = make_parser()
     argv = sys.argv[1:] if argv is None else argv
@@ -1127,7 +1137,7 @@ def main(argv=None):
         if args.resume:
             args = resume_args(parser, args, args.resume)
         check_args(args, given)
-        with cpu_numerics(args.bf16):
+        with flushed_denormals():
             train(args)
     except UserError as e:
         print(f"td3fg.py: error: {e}", file=sys.stderr)
