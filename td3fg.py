@@ -357,10 +357,23 @@ def load_demos(dataset_id, num_demos, seed, env):
         parts["ends"][-1][-1] = True  # an episode cut short by the recorder still ends here
         returns.append(float(episode.rewards.sum()))
     demos = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
-    metadata = dataset.storage.metadata
-    demos["ref_scores"] = (metadata.get("ref_min_score"), metadata.get("ref_max_score"))
+    demos["ref_scores"] = reference_scores(dataset)
     demos["returns"] = np.array(returns)
     return demos
+
+
+def reference_scores(dataset):
+    """D4RL's random and expert returns for the dataset's task, (None, None) where it has none."""
+    metadata = dataset.storage.metadata
+    return metadata.get("ref_min_score"), metadata.get("ref_max_score")
+
+
+def shipped_reference_scores(env_id):
+    """The reference scores of the shipped dataset for env_id, for the methods that load no demos."""
+    dataset_id = DEFAULT_DATASETS.get(env_id)
+    if dataset_id is None or not (data_root() / dataset_id).is_dir():
+        return None, None
+    return reference_scores(open_dataset(dataset_id))
 
 
 def normalized_score(ret, ref_scores):
@@ -843,7 +856,7 @@ def train(args):
         print("reward: D4RL correction on (the installed env adds +0.1*||palm - object||; subtracting 0.2x)")
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    demos, ref_scores = None, (None, None)
+    demos, ref_scores = None, shipped_reference_scores(args.env_id)
     if algo != "td3" and args.dataset != "none":
         dataset_id = args.dataset or DEFAULT_DATASETS.get(args.env_id)
         if dataset_id is None:

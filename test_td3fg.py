@@ -760,8 +760,10 @@ def test_every_method_runs_on_every_env(tmp_path, env_id, algo):
     extra += [] if algo == "td3" else ["--num-demos", "3"]
     run_dir = run(tmp_path, "--algo", algo, "--env-id", env_id, "--total-timesteps", "150", "--eval-every",
                   "150", "--learning-starts", "100", *extra)
-    steps = [int(r["step"]) for r in read_csv(run_dir / "eval.csv")]
-    assert steps == ([0] if algo == "bc" else [150])
+    rows = read_csv(run_dir / "eval.csv")
+    assert [int(r["step"]) for r in rows] == ([0] if algo == "bc" else [150])
+    has_d4rl_scores = env_id.startswith("AdroitHand")  # the MuJoCo datasets carry none
+    assert bool(rows[0]["normalized"]) == has_d4rl_scores  # TD3, which loads no demos, included
 
 
 # --- robustness: resume, corrupt checkpoints, kills, non-finite losses -------------------------------------------
@@ -888,6 +890,7 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
         td3fg.write_eval_csv(d / "eval.csv", [td3fg.eval_row(1000 * (i + 1), r, 0.0, 0.5, None)
                                               for i, r in enumerate(returns)])
         (d / "generator.json").write_text(json.dumps({"return_mean": 10.0 * seed}))
+        (d / "args.json").write_text(json.dumps({"args": {"env_id": HAMMER}}))  # normalized from its D4RL scores
         (d / "stdout.log").write_text("".join(
             f"step {1000 * (i + 1):>8} |   90 steps/s | return {r:9.1f} +-     0.0 | success  50% | "
             f"qf_loss 1.0 actor_loss 0.5 bc_loss {0.1 * (i + 1):.3g} q1 {100 * (i + 1)}\n" for i, r in enumerate(returns)))
@@ -902,4 +905,5 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
     assert row[4].startswith("6 [") and row[5].startswith("4 [") and row[6].startswith("6 [")
     low, high = (float(x) for x in row[4][row[4].index("[") + 1:-1].split(", "))
     assert 4 <= low <= 6 <= high <= 8  # the bootstrap interval of the final returns
-    assert row[7:] == ["6", "50%", "50%", "10"]
+    norm = " / ".join(f"{td3fg.normalized_score(x, (-274.856578, 12794.134825156867)):.1f}" for x in (6, 40 / 9, 19 / 3))
+    assert row[7:] == ["6", "50%", "50%", norm, "10"]  # IQM, success final and last 3, D4RL-normalized, generator

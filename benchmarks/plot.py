@@ -6,7 +6,8 @@ Run folders are named <env>__<config>__s<seed> (as benchmarks/sweep.py names the
 <env>__<config> form a group. For each env, writes <out>/<env>.png: eval return and success rate vs env steps,
 the mean over seeds with a 95% bootstrap band. Prints a markdown table per group: the final eval, the mean of
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
-interquartile mean (IQM) of the final returns over seeds and the generator's own score. Then, per td3fg run,
+interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
+generator's own score. Then, per td3fg run,
 the BC distance and the critic's mean Q1 at its best and at its last eval, read from its stdout.log.
 """
 
@@ -14,10 +15,14 @@ import argparse
 import csv
 import json
 import re
+import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import td3fg  # noqa: E402
 
 RUN_NAME = re.compile(r"^(?P<env>[^_]+)__(?P<config>.+)__s(?P<seed>\d+)$")
 
@@ -26,6 +31,13 @@ def read_run(run_dir):
     with open(run_dir / "eval.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     run = {k: np.array([float(r[k]) for r in rows]) for k in ("step", "return_mean", "success")}
+    run["normalized"] = np.array([float(r["normalized"] or "nan") for r in rows])
+    if np.isnan(run["normalized"]).all() and (run_dir / "args.json").exists():
+        # a run that loaded no demos (TD3): the D4RL scores of the shipped dataset for its env
+        env_id = json.loads((run_dir / "args.json").read_text())["args"]["env_id"]
+        ref = td3fg.shipped_reference_scores(env_id)
+        if None not in ref:
+            run["normalized"] = td3fg.normalized_score(run["return_mean"], ref)
     run["generator"] = generator_return(run_dir)
     return run
 
@@ -67,12 +79,13 @@ def iqm(values):
 def summary(runs):
     """Per-seed final / last-3 mean / best eval return and final success, over the steps all seeds share."""
     common = min(len(r["step"]) for r in runs.values())
-    out = {"final": [], "last3": [], "best": [], "success": [], "success_last3": [], "steps": 0}
+    out = {"final": [], "last3": [], "best": [], "success": [], "success_last3": [], "normalized": [], "steps": 0}
     for r in runs.values():
-        ret = r["return_mean"][:common]
+        ret, norm = r["return_mean"][:common], r["normalized"][:common]
         out["final"].append(ret[-1])
         out["last3"].append(ret[-3:].mean())
         out["best"].append(ret.max())
+        out["normalized"].append((norm[-1], norm[-3:].mean(), norm.max()))
         out["success"].append(r["success"][:common][-1])
         out["success_last3"].append(r["success"][:common][-3:].mean())
         out["steps"] = int(r["step"][common - 1])
@@ -86,14 +99,17 @@ def fmt(values):
 
 def table(groups):
     lines = ["| env | config | seeds | steps | final | mean of last 3 | best | IQM final | success final | "
-             "success last 3 | generator |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "success last 3 | normalized: final / last 3 / best | generator |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (env, config), runs in sorted(groups.items()):
         s = summary(runs)
         gens = [r["generator"] for r in runs.values() if r["generator"] is not None]
         gen = f"{np.mean(gens):.0f}" if gens else "–"
+        norm = np.mean(s["normalized"], axis=0)
+        norm = "–" if np.isnan(norm).any() else " / ".join(f"{x:.1f}" for x in norm)
         lines.append(f"| {env} | {config} | {len(runs)} | {s['steps']:,} | {fmt(s['final'])} | {fmt(s['last3'])} | "
                      f"{fmt(s['best'])} | {iqm(s['final']):.0f} | {np.mean(s['success']):.0%} | "
-                     f"{np.mean(s['success_last3']):.0%} | {gen} |")
+                     f"{np.mean(s['success_last3']):.0%} | {norm} | {gen} |")
     return "\n".join(lines)
 
 
