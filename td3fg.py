@@ -893,10 +893,12 @@ def train(args):
     env.action_space.seed(args.seed)  # random warm-up actions
     as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)
 
-    # networks: SACfD's actor is stochastic, DDPGfD has one critic, TD3 and SAC two
-    ActorClass = GaussianActor if algo == "sacfd" else Actor
-    actor = ActorClass(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
-    actor_target = ActorClass(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
+    # networks: SACfD's actor is stochastic and has no target, DDPGfD has one critic, TD3 and SAC two
+    if algo == "sacfd":
+        actor, actor_target = GaussianActor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device), None
+    else:
+        actor = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
+        actor_target = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device)
     num_critics = 1 if algo == "ddpgfd" else 2
     critic = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
     critic_target = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
@@ -908,9 +910,8 @@ def train(args):
     alpha_opt = torch.optim.Adam([log_alpha], lr=args.critic_lr)
     target_entropy = -float(act_dim)
     nets = {"actor": actor, "actor_target": actor_target, "critic": critic, "critic_target": critic_target,
-            "actor_opt": actor_opt, "critic_opt": critic_opt, "alpha_opt": alpha_opt}
-    if generator is not None:
-        nets["generator"] = generator
+            "actor_opt": actor_opt, "critic_opt": critic_opt, "alpha_opt": alpha_opt, "generator": generator}
+    nets = {key: module for key, module in nets.items() if module is not None}  # what the checkpoint holds
 
     # replay: DDPGfD and SACfD keep all demos for ever, the demo-replay ablation N of them
     fixed = None
@@ -1028,7 +1029,8 @@ def train(args):
             if algo == "td3fg" and rb.num_fixed:  # --demo-replay: the demo rows' G(s), now that G is trained
                 with torch.no_grad():
                     rb.data["generator_actions"][: rb.num_fixed] = generator(rb.data["obs"][: rb.num_fixed])
-        actor_target.load_state_dict(actor.state_dict())
+        if actor_target is not None:
+            actor_target.load_state_dict(actor.state_dict())
         critic_target.load_state_dict(critic.state_dict())
         if fixed is not None and algo in ("ddpgfd", "sacfd"):
             # "they pre-train the model and store the demonstrations in the replay buffer"
