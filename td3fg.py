@@ -26,6 +26,7 @@ import json
 import os
 import platform
 import re
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -762,7 +763,18 @@ def versions():
 
     return {"python": platform.python_version(), "torch": torch.__version__, "gymnasium": gym.__version__,
             "gymnasium_robotics": gymnasium_robotics.__version__, "mujoco": mujoco.__version__,
-            "minari": minari.__version__, "numpy": np.__version__, "platform": platform.platform()}
+            "minari": minari.__version__, "numpy": np.__version__, "platform": platform.platform(),
+            "td3fg_commit": git_commit()}
+
+
+def git_commit():
+    """The project's git commit, with "+changes" if td3fg.py differs from it; None outside a git checkout."""
+    try:
+        run = lambda *cmd: subprocess.run(["git", "-C", str(PROJECT_DIR), *cmd], capture_output=True, text=True,
+                                          timeout=10, check=True).stdout.strip()
+        return run("rev-parse", "HEAD") + ("+changes" if run("status", "--porcelain", "td3fg.py") else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def read_eval_csv(path, up_to_step):

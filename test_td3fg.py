@@ -7,6 +7,7 @@ import csv
 import json
 import math
 import os
+import re
 import shutil
 import socket
 from pathlib import Path
@@ -310,6 +311,8 @@ def test_short_run_writes_eval_csv_tensorboard_and_args(tmp_path, capsys):
     assert list(run_dir.glob("events.out.tfevents.*"))
     saved = json.loads((run_dir / "args.json").read_text())
     assert saved["args"]["seed"] == 0 and "torch" in saved["versions"]
+    commit = saved["versions"]["td3fg_commit"]  # None only outside a git checkout
+    assert commit is None or re.fullmatch(r"[0-9a-f]{40}(\+changes)?", commit)
     out = capsys.readouterr().out
     assert "generator:" in out and "BC loss" in out and out.count("steps/s") == 3
 
@@ -907,3 +910,15 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
     assert 4 <= low <= 6 <= high <= 8  # the bootstrap interval of the final returns
     norm = " / ".join(f"{td3fg.normalized_score(x, (-274.856578, 12794.134825156867)):.1f}" for x in (6, 40 / 9, 19 / 3))
     assert row[7:] == ["6", "50%", "50%", norm, "10"]  # IQM, success final and last 3, D4RL-normalized, generator
+
+
+def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(tmp_path, capsys):
+    import benchmarks.plot
+
+    results = td3fg.PROJECT_DIR / "results"
+    benchmarks.plot.main([str(results / "runs"), "--out", str(tmp_path)])
+    printed = capsys.readouterr().out
+    readme = (results / "README.md").read_text()
+    for marker in ("<!-- main table -->", "<!-- losses table -->"):
+        table = readme.split(marker)[1].split("<!-- end -->")[0].strip()
+        assert table and table in printed, marker
