@@ -333,6 +333,10 @@ def subsample_episodes(episode_ids, num, seed):
     return np.sort(np.random.default_rng(seed).choice(episode_ids, num, replace=False))
 
 
+# what a transition holds, in the demos and in the replay buffer
+TRANSITION_FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations", "ends")
+
+
 def load_demos(dataset_id, num_demos, seed, env):
     """The demo transitions of `num_demos` episodes (a seeded subsample when the dataset has more), as
     float32 arrays, and the dataset's D4RL reference scores when it has them."""
@@ -346,7 +350,7 @@ def load_demos(dataset_id, num_demos, seed, env):
         raise UserError(f"--num-demos {num_demos} is more than the {dataset.total_episodes} episodes "
                         f"of {dataset_id!r}")
     episode_ids = subsample_episodes(dataset.episode_indices, num_demos, seed)
-    parts = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminations", "ends")}
+    parts = {k: [] for k in TRANSITION_FIELDS}
     returns = []
     for episode in dataset.iterate_episodes(episode_ids):
         parts["obs"].append(episode.observations[:-1])
@@ -476,7 +480,7 @@ def soft_update(target, online, tau):
 # as `fixed` stay in the first rows for ever; new data wraps around behind them.
 # ---------------------------------------------------------------------------------------------------------
 class ReplayBuffer:
-    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations", "ends", "generator_actions")
+    FIELDS = (*TRANSITION_FIELDS, "generator_actions")
 
     def __init__(self, capacity, obs_dim, act_dim, device, fixed=None, prioritized=False):
         num_fixed = 0 if fixed is None else len(fixed["obs"])
@@ -868,16 +872,17 @@ def train(args):
         print("reward: D4RL correction on (the installed env adds +0.1*||palm - object||; subtracting 0.2x)")
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    demos, ref_scores = None, shipped_reference_scores(args.env_id)
+    demos = None
     if algo != "td3" and args.dataset != "none":
         dataset_id = args.dataset or DEFAULT_DATASETS.get(args.env_id)
         if dataset_id is None:
             raise UserError(f"no shipped dataset for {args.env_id}; give one with --dataset (or --dataset none)")
         demos = load_demos(dataset_id, args.num_demos, args.seed, env)
-        ref_scores = demos["ref_scores"]
         if args.demo_replay > len(demos["obs"]):
             raise UserError(f"--demo-replay {args.demo_replay} is more than the {len(demos['obs'])} demo "
                             f"transitions of {args.num_demos} episodes")
+    # D4RL-normalized scores: the demos' reference returns, or the shipped dataset's for methods without demos
+    ref_scores = demos["ref_scores"] if demos is not None else shipped_reference_scores(args.env_id)
 
     # the checkpoint is read before anything is written, so that a bad one leaves the run folder as it was
     ckpt = None
@@ -1079,7 +1084,8 @@ def train(args):
             with torch.inference_mode():
                 obs_t = as_tensor(obs)
                 pi_action = actor(obs_t).cpu().numpy()
-                g_action = generator(obs_t).cpu().numpy() if algo == "td3fg" else 0.0
+                if algo == "td3fg":
+                    g_action = generator(obs_t).cpu().numpy()
             if algo == "td3fg":
                 # TD3fG part 2: Eq. (7), the OU noise and the generator's action as a decaying bias
                 action = exploration_action(pi_action, noise, g_action, w, low, high, args.generator_bias)

@@ -238,17 +238,23 @@ def test_td_target_bootstraps_through_truncation_not_termination():
     np.testing.assert_allclose(y.numpy(), [1.0 + 0.9 * 3.0, 1.0])
 
 
+def separate_critic(obs, act, layers):
+    """One plain MLP critic, Q(s, a), from (weight, bias) pairs."""
+    x = torch.cat([obs, act], -1)
+    for j, (w, b) in enumerate(layers):
+        x = x @ w + b
+        x = torch.relu(x) if j < len(layers) - 1 else x
+    return x.squeeze(-1)
+
+
 def test_twin_critic_equals_two_separate_critics():
     torch.manual_seed(0)
     critic = td3fg.TwinCritic(4, 2, [16, 16])
     obs, act = torch.randn(8, 4), torch.randn(8, 2, requires_grad=True)
     q = critic(obs, act)
     for i in range(2):
-        x = torch.cat([obs, act], -1)
-        for j, (w, b) in enumerate(zip(critic.weights, critic.biases)):
-            x = x @ w[i] + b[i]
-            x = torch.relu(x) if j < 2 else x
-        torch.testing.assert_close(q[i], x.squeeze(-1))
+        layers = [(w[i], b[i]) for w, b in zip(critic.weights, critic.biases)]
+        torch.testing.assert_close(q[i], separate_critic(obs, act, layers))
     torch.testing.assert_close(critic(obs, act, num_critics=1)[0], q[0])
     assert not torch.equal(q[0], q[1])  # independently initialised
 
@@ -261,11 +267,7 @@ def test_twin_critic_gradients_equal_those_of_two_separate_critics():
     for i in range(2):
         layers = [(w[i].detach().clone().requires_grad_(), b[i].detach().clone().requires_grad_())
                   for w, b in zip(critic.weights, critic.biases)]
-        x = torch.cat([obs, act], -1)
-        for j, (w, b) in enumerate(layers):
-            x = x @ w + b
-            x = torch.relu(x) if j < 2 else x
-        (x.squeeze(-1) - y[i]).pow(2).mean().backward()
+        (separate_critic(obs, act, layers) - y[i]).pow(2).mean().backward()
         for (w, b), w_twin, b_twin in zip(layers, critic.weights, critic.biases):
             torch.testing.assert_close(w_twin.grad[i], w.grad)
             torch.testing.assert_close(b_twin.grad[i], b.grad)

@@ -7,8 +7,8 @@ Run folders are named <env>__<config>__s<seed> (as benchmarks/sweep.py names the
 the mean over seeds with a 95% bootstrap band. Prints a markdown table per group: the final eval, the mean of
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
 interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
-generator's own score. Then, per td3fg run,
-the BC distance and the critic's mean Q1 at its best and at its last eval, read from its stdout.log.
+generator's own score. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
+last eval, read from its stdout.log.
 """
 
 import argparse
