@@ -121,10 +121,7 @@ def subsample(dataset, episodes, seed, out_id, overwrite):
 # Commands
 # ---------------------------------------------------------------------------------------------------------
 def cmd_list(args):
-    os.environ["MINARI_DATASETS_PATH"] = str(td3fg.data_root())
-    import minari
-
-    datasets = minari.list_local_datasets() if td3fg.data_root().is_dir() else {}
+    datasets = td3fg.local_datasets()
     if not datasets:
         print(f"no datasets under {td3fg.data_root()}")
     for dataset_id, metadata in sorted(datasets.items()):

@@ -309,6 +309,19 @@ def data_root():
     return Path(os.environ.get("MINARI_DATASETS_PATH", DATA_ROOT))
 
 
+def local_datasets():
+    """minari.list_local_datasets() of data_root(): {dataset id: metadata}."""
+    os.environ["MINARI_DATASETS_PATH"] = str(data_root())
+    import minari
+
+    if not data_root().is_dir():
+        return {}
+    try:
+        return minari.list_local_datasets()
+    except ValueError as e:  # Minari cannot list a root that holds a folder it does not read as a dataset id
+        raise UserError(f"the datasets under {data_root()} cannot be listed: {e}".splitlines()[0]) from None
+
+
 def open_dataset(dataset_id):
     """minari.load_dataset from data_root(), with a one-line error that says what is there instead."""
     os.environ["MINARI_DATASETS_PATH"] = str(data_root())
@@ -317,10 +330,13 @@ def open_dataset(dataset_id):
     try:
         return minari.load_dataset(dataset_id)
     except (FileNotFoundError, ValueError) as e:
-        local = sorted(minari.list_local_datasets()) if data_root().is_dir() else []
+        try:
+            local = ", ".join(sorted(local_datasets())) or "none"
+        except UserError as listing:
+            local = f"none readable ({listing})"
         raise UserError(
             f"dataset {dataset_id!r} not found under {data_root()} ({type(e).__name__}); "
-            f"local datasets: {', '.join(local) or 'none'}; get one with `python demos.py download ID` "
+            f"local datasets: {local}; get one with `python demos.py download ID` "
             f"or set MINARI_DATASETS_PATH") from None
 
 

@@ -508,6 +508,18 @@ def test_demos_list_shows_each_dataset(data_root, capsys):
     assert lines[0].split()[:3] == ["local/door/weak-v0", "AdroitHandDoor-v1", "100"] and "20,000" in lines[0]
 
 
+
+def test_a_data_root_minari_cannot_list_gives_one_line_errors(tmp_path, monkeypatch, capsys):
+    """A root that holds another root (data/data/local/...) makes minari.list_local_datasets raise."""
+    shutil.copytree(td3fg.DATA_ROOT / "local" / "door", tmp_path / "data" / "local" / "door")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    assert demos_error(capsys, "list").startswith(f"demos.py: error: the datasets under {tmp_path} cannot be listed")
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--env-id", DOOR, "--runs-dir", str(tmp_path / "runs")])
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and len(err.splitlines()) == 1
+    assert "dataset 'local/door/weak-v0' not found" in err and "none readable" in err
+
 def test_demos_stats_match_an_independent_count(data_root, capsys, tmp_path):
     demos.main(["stats", "local/hammer/weak-v0", "--plot", str(tmp_path / "h.png")])
     row = capsys.readouterr().out.splitlines()[2].strip("| ").split(" | ")
