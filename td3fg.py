@@ -115,12 +115,14 @@ def make_parser():
     add("--batch-size", type=int, default=256, help="replay batch size")
     add("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity")
     add("--gamma", type=float, default=0.99, help="discount factor")
-    add("--tau", type=float, default=0.005, help="target network soft-update rate")
+    add("--tau", type=float, default=None,
+        help="target network soft-update rate (default 0.005, TD3's; ddpgfd: 0.001, DDPG's)")
     add("--policy-noise", type=float, default=0.2, help="std of TD3's target policy smoothing noise")
     add("--noise-clip", type=float, default=0.5, help="clip of TD3's target policy smoothing noise")
     add("--policy-delay", type=int, default=2, help="TD3's critic updates per actor and target update")
-    add("--actor-lr", type=float, default=3e-4, help="Adam learning rate of the actor")
-    add("--critic-lr", type=float, default=3e-4, help="Adam learning rate of the critics (and SAC's alpha)")
+    add("--actor-lr", type=float, default=None, help="Adam learning rate of the actor (default 3e-4; ddpgfd: 1e-4)")
+    add("--critic-lr", type=float, default=None,
+        help="Adam learning rate of the critics and SAC's alpha (default 3e-4; ddpgfd: 1e-3)")
     add("--exploration-noise", choices=["gaussian", "ou"], default="gaussian",
         help="td3, bc-finetune, ddpgfd: N(0, --gaussian-std) as in Fujimoto's TD3, or the OU process below")
     add("--gaussian-std", type=float, default=0.1, help="std of the Gaussian exploration noise")
@@ -173,7 +175,8 @@ def make_parser():
 
 def check_args(args, given):
     """Values argparse cannot check alone; `given` holds the flags the user set (those not at their default).
-    Fills in the derived defaults (t_max, t1, t2) so that args.json records the values the run used."""
+    Fills in the derived defaults (t_max, t1, t2, tau, learning rates) so that args.json records the values
+    the run used."""
     if args.total_timesteps <= 0:
         raise UserError(f"--total-timesteps must be positive, got {args.total_timesteps}")
     if args.num_demos <= 0:
@@ -186,6 +189,12 @@ def check_args(args, given):
         if value is not None and not 0 < value <= args.t_max:
             raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
         setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
+    # TD3's rates, but DDPGfD builds on DDPG and keeps DDPG's (Lillicrap et al.): with TD3's, its pre-training
+    # on the demos alone diverged (Q1 ~1e8 after 10,000 updates; see README, Choices)
+    ddpg = args.algo == "ddpgfd"
+    for name, td3_value, ddpg_value in (("tau", 0.005, 0.001), ("actor_lr", 3e-4, 1e-4), ("critic_lr", 3e-4, 1e-3)):
+        if getattr(args, name) is None:
+            setattr(args, name, ddpg_value if ddpg else td3_value)
     for name in ("bc_floor", "explore_floor"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise UserError(f"--{flag(name)} must lie in [0, 1], got {getattr(args, name)}")

@@ -714,6 +714,16 @@ def test_ablation_switches_change_only_their_weight():
         assert vars(td3fg.td3fg_weights(t, a)) == {**vars(full), **changed}
 
 
+
+@pytest.mark.parametrize("argv, expected", [
+    ([], (0.005, 3e-4, 3e-4)), (["--algo", "td3"], (0.005, 3e-4, 3e-4)),
+    (["--algo", "ddpgfd"], (0.001, 1e-4, 1e-3)),  # DDPG's rates
+    (["--algo", "ddpgfd", "--tau", "0.005", "--critic-lr", "3e-4"], (0.005, 1e-4, 3e-4))])
+def test_rates_default_to_td3s_and_to_ddpgs_for_ddpgfd(argv, expected):
+    args = td3fg.make_parser().parse_args(argv)
+    td3fg.check_args(args, set())
+    assert (args.tau, args.actor_lr, args.critic_lr) == expected
+
 def test_bc_finetune_starts_at_the_generators_weights(tmp_path):
     run_dir = run(tmp_path, "--algo", "bc-finetune", "--env-id", DOOR, "--total-timesteps", "100",
                   "--eval-every", "100", "--learning-starts", "1000")
