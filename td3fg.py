@@ -190,7 +190,7 @@ def check_args(args, given):
             raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
         setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
     # TD3's rates, but DDPGfD builds on DDPG and keeps DDPG's (Lillicrap et al.): with TD3's, its pre-training
-    # on the demos alone diverged (Q1 ~1e8 after 10,000 updates; see README, Choices)
+    # on the demos alone diverged (Q1 ~1e8 after 10,000 updates; README, Methods)
     ddpg = args.algo == "ddpgfd"
     for name, td3_value, ddpg_value in (("tau", 0.005, 0.001), ("actor_lr", 3e-4, 1e-4), ("critic_lr", 3e-4, 1e-3)):
         if getattr(args, name) is None:
