@@ -116,13 +116,14 @@ def make_parser():
     add("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity")
     add("--gamma", type=float, default=0.99, help="discount factor")
     add("--tau", type=float, default=None,
-        help="target network soft-update rate (default 0.005, TD3's; ddpgfd: 0.001, DDPG's)")
+        help="target network soft-update rate (default 0.005, TD3's; ddpgfd, sacfd: 0.001, DDPG's)")
     add("--policy-noise", type=float, default=0.2, help="std of TD3's target policy smoothing noise")
     add("--noise-clip", type=float, default=0.5, help="clip of TD3's target policy smoothing noise")
     add("--policy-delay", type=int, default=2, help="TD3's critic updates per actor and target update")
-    add("--actor-lr", type=float, default=None, help="Adam learning rate of the actor (default 3e-4; ddpgfd: 1e-4)")
+    add("--actor-lr", type=float, default=None,
+        help="Adam learning rate of the actor (default 3e-4; ddpgfd, sacfd: 1e-4)")
     add("--critic-lr", type=float, default=None,
-        help="Adam learning rate of the critics and SAC's alpha (default 3e-4; ddpgfd: 1e-3)")
+        help="Adam learning rate of the critics and SAC's alpha (default 3e-4; ddpgfd, sacfd: 1e-3)")
     add("--exploration-noise", choices=["gaussian", "ou"], default="gaussian",
         help="td3, bc-finetune, ddpgfd: N(0, --gaussian-std) as in Fujimoto's TD3, or the OU process below")
     add("--gaussian-std", type=float, default=0.1, help="std of the Gaussian exploration noise")
@@ -189,12 +190,12 @@ def check_args(args, given):
         if value is not None and not 0 < value <= args.t_max:
             raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
         setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
-    # TD3's rates, but DDPGfD builds on DDPG and keeps DDPG's (Lillicrap et al.): with TD3's, its pre-training
-    # on the demos alone diverged (Q1 ~1e8 after 10,000 updates; README, Methods)
-    ddpg = args.algo == "ddpgfd"
+    # TD3's rates; the methods that pre-train on the demos alone take DDPG's slower ones (Lillicrap et al.):
+    # with TD3's, DDPGfD's pre-training diverged, and SACfD's with SAC's (Q ~1e8; README, Methods)
+    slow = args.algo in ("ddpgfd", "sacfd")
     for name, td3_value, ddpg_value in (("tau", 0.005, 0.001), ("actor_lr", 3e-4, 1e-4), ("critic_lr", 3e-4, 1e-3)):
         if getattr(args, name) is None:
-            setattr(args, name, ddpg_value if ddpg else td3_value)
+            setattr(args, name, ddpg_value if slow else td3_value)
     for name in ("bc_floor", "explore_floor"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise UserError(f"--{flag(name)} must lie in [0, 1], got {getattr(args, name)}")

@@ -717,9 +717,9 @@ def test_ablation_switches_change_only_their_weight():
 
 @pytest.mark.parametrize("argv, expected", [
     ([], (0.005, 3e-4, 3e-4)), (["--algo", "td3"], (0.005, 3e-4, 3e-4)),
-    (["--algo", "ddpgfd"], (0.001, 1e-4, 1e-3)),  # DDPG's rates
+    (["--algo", "ddpgfd"], (0.001, 1e-4, 1e-3)), (["--algo", "sacfd"], (0.001, 1e-4, 1e-3)),  # DDPG's rates
     (["--algo", "ddpgfd", "--tau", "0.005", "--critic-lr", "3e-4"], (0.005, 1e-4, 3e-4))])
-def test_rates_default_to_td3s_and_to_ddpgs_for_ddpgfd(argv, expected):
+def test_rates_default_to_td3s_and_to_ddpgs_for_the_pretraining_methods(argv, expected):
     args = td3fg.make_parser().parse_args(argv)
     td3fg.check_args(args, set())
     assert (args.tau, args.actor_lr, args.critic_lr) == expected
@@ -743,8 +743,11 @@ def test_bc_is_the_generator_evaluated(tmp_path):
                                                           ["return_mean"])
 
 
+SAC_RATES = ["--tau", "0.005", "--actor-lr", "3e-4", "--critic-lr", "1e-3"]  # CleanRL's, not SACfD's DDPG ones
+
+
 @pytest.mark.parametrize("algo, steps, extra", [("td3", "8000", []), ("td3", "8000", ["--bf16"]),
-                                               ("sacfd", "5000", ["--dataset", "none", "--critic-lr", "1e-3"])],
+                                               ("sacfd", "5000", ["--dataset", "none", *SAC_RATES])],
                          ids=["td3", "td3-bf16", "sac"])
 def test_td3_and_sac_learn_pendulum(tmp_path, algo, steps, extra):
     flags = ["--algo", algo, "--env-id", "Pendulum-v1", "--total-timesteps", steps, "--learning-starts", "1000",
