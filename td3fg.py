@@ -191,7 +191,7 @@ def check_args(args, given):
             raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
         setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
     # TD3's rates; the methods that pre-train on the demos alone take DDPG's slower ones (Lillicrap et al.):
-    # with TD3's, DDPGfD's pre-training diverged, and SACfD's with SAC's (Q ~1e8; README, Methods)
+    # at TD3's, both DDPGfD's and SACfD's pre-training diverged (Q ~1e8; README, Methods)
     slow = args.algo in ("ddpgfd", "sacfd")
     for name, td3_value, ddpg_value in (("tau", 0.005, 0.001), ("actor_lr", 3e-4, 1e-4), ("critic_lr", 3e-4, 1e-3)):
         if getattr(args, name) is None:

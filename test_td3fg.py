@@ -508,7 +508,6 @@ def test_demos_list_shows_each_dataset(data_root, capsys):
     assert lines[0].split()[:3] == ["local/door/weak-v0", "AdroitHandDoor-v1", "100"] and "20,000" in lines[0]
 
 
-
 def test_a_data_root_minari_cannot_list_gives_one_line_errors(tmp_path, monkeypatch, capsys):
     """A root that holds another root (data/data/local/...) makes minari.list_local_datasets raise."""
     shutil.copytree(td3fg.DATA_ROOT / "local" / "door", tmp_path / "data" / "local" / "door")
@@ -519,6 +518,7 @@ def test_a_data_root_minari_cannot_list_gives_one_line_errors(tmp_path, monkeypa
     err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2 and len(err.splitlines()) == 1
     assert "dataset 'local/door/weak-v0' not found" in err and "none readable" in err
+
 
 def test_demos_stats_match_an_independent_count(data_root, capsys, tmp_path):
     demos.main(["stats", "local/hammer/weak-v0", "--plot", str(tmp_path / "h.png")])
@@ -714,7 +714,6 @@ def test_ablation_switches_change_only_their_weight():
         assert vars(td3fg.td3fg_weights(t, a)) == {**vars(full), **changed}
 
 
-
 @pytest.mark.parametrize("argv, expected", [
     ([], (0.005, 3e-4, 3e-4)), (["--algo", "td3"], (0.005, 3e-4, 3e-4)),
     (["--algo", "ddpgfd"], (0.001, 1e-4, 1e-3)), (["--algo", "sacfd"], (0.001, 1e-4, 1e-3)),  # DDPG's rates
@@ -723,6 +722,7 @@ def test_rates_default_to_td3s_and_to_ddpgs_for_the_pretraining_methods(argv, ex
     args = td3fg.make_parser().parse_args(argv)
     td3fg.check_args(args, set())
     assert (args.tau, args.actor_lr, args.critic_lr) == expected
+
 
 def test_bc_finetune_starts_at_the_generators_weights(tmp_path):
     run_dir = run(tmp_path, "--algo", "bc-finetune", "--env-id", DOOR, "--total-timesteps", "100",
