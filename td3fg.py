@@ -494,10 +494,29 @@ class TwinCritic(nn.Module):
         return x.squeeze(-1)
 
 
+def flat_parameters(module, grads=True):
+    """Make MODULE's parameters views into one flat tensor, and (with grads) their .grad views into one flat
+    gradient; return the flat tensor. Adam then updates one tensor, a soft update is one lerp and zeroing the
+    gradients one fill, instead of an op (and its Python) per weight and bias: the same arithmetic in fewer
+    calls, which is what a small network's update on a CPU is short of. Backward adds into the views in place;
+    zero them with `flat.grad.zero_()`, as zero_grad(set_to_none=True) would cut them loose."""
+    params = list(module.parameters())
+    flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
+    flat.grad = torch.zeros_like(flat) if grads else None
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.data = flat.data[offset:offset + n].view_as(p)
+        if grads:
+            p.grad = flat.grad[offset:offset + n].view_as(p)
+        offset += n
+    return flat
+
+
 def soft_update(target, online, tau):
-    """theta' <- tau * theta + (1 - tau) * theta', for all parameters at once."""
+    """theta' <- tau * theta + (1 - tau) * theta', on flat parameter tensors (flat_parameters)."""
     with torch.no_grad():
-        torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+        target.lerp_(online, tau)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -946,9 +965,12 @@ def train(args):
     critic = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
     critic_target = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
     generator = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device) if uses_generator else None
+    actor_params, critic_params = flat_parameters(actor), flat_parameters(critic)
+    actor_target_params = flat_parameters(actor_target, grads=False) if actor_target is not None else None
+    critic_target_params = flat_parameters(critic_target, grads=False)
     weight_decay = args.l2 if algo == "ddpgfd" else 0.0
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, weight_decay=weight_decay, fused=True)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, weight_decay=weight_decay, fused=True)
+    actor_opt = torch.optim.Adam([actor_params], lr=args.actor_lr, weight_decay=weight_decay, fused=True)
+    critic_opt = torch.optim.Adam([critic_params], lr=args.critic_lr, weight_decay=weight_decay, fused=True)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # SAC's entropy temperature
     alpha_opt = torch.optim.Adam([log_alpha], lr=args.critic_lr)
     target_entropy = -float(act_dim)
@@ -979,7 +1001,7 @@ def train(args):
             qf_loss = sac_critic_loss(batch, actor, critic, critic_target, alpha, args.gamma)
         else:  # td3fg, td3, bc-finetune: TD3's critics
             qf_loss = critic_loss(batch, actor_target, critic, critic_target, args)
-        critic_opt.zero_grad(set_to_none=True)
+        critic_params.grad.zero_()
         qf_loss.backward()
         critic_opt.step()
         out["qf_loss"] = qf_loss.detach()
@@ -1006,7 +1028,7 @@ def train(args):
                 actor_loss = -q1.mean()
         if algo == "ddpgfd":
             action_grad = torch.autograd.grad(q1.sum(), pi, retain_graph=True)[0]
-        actor_opt.zero_grad(set_to_none=True)
+        actor_params.grad.zero_()
         actor_loss.backward()
         actor_opt.step()
         critic.requires_grad_(True)
@@ -1019,11 +1041,11 @@ def train(args):
             out.update(alpha=log_alpha.detach().exp()[0])
         else:
             out.update(q1=q1.detach().mean())  # the critic's value of the policy: watch it for overestimation
-            soft_update(actor_target, actor, args.tau)
+            soft_update(actor_target_params, actor_params, args.tau)
         if algo == "ddpgfd":
             rb.priorities[idx] = ddpgfd_priorities(td_error, action_grad, (idx < rb.num_fixed).float(),
                                                    args.lambda_actor, args.per_eps, args.per_eps_demo)
-        soft_update(critic_target, critic, args.tau)
+        soft_update(critic_target_params, critic_params, args.tau)
         return out
 
     from torch.utils.tensorboard import SummaryWriter

@@ -273,6 +273,32 @@ def test_twin_critic_gradients_equal_those_of_two_separate_critics():
             torch.testing.assert_close(b_twin.grad[i], b.grad)
 
 
+def test_flat_parameters_train_and_soft_update_as_separate_ones_do():
+    torch.manual_seed(0)
+    nets = [td3fg.TwinCritic(4, 2, [16, 16]) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    targets = [td3fg.TwinCritic(4, 2, [16, 16]) for _ in range(2)]
+    targets[1].load_state_dict(targets[0].state_dict())
+    flat, flat_target = td3fg.flat_parameters(nets[1]), td3fg.flat_parameters(targets[1], grads=False)
+    opts = [torch.optim.Adam(nets[0].parameters(), lr=1e-2), torch.optim.Adam([flat], lr=1e-2)]
+    obs, act, y = torch.randn(8, 4), torch.randn(8, 2), torch.randn(2, 8)
+    for _ in range(3):
+        opts[0].zero_grad(set_to_none=True)
+        flat.grad.zero_()
+        for net, opt in zip(nets, opts):
+            (net(obs, act) - y).pow(2).mean(dim=1).sum().backward()
+            opt.step()
+        with torch.no_grad():
+            for p, tp in zip(nets[0].parameters(), targets[0].parameters()):
+                tp.lerp_(p, 0.1)
+        td3fg.soft_update(flat_target, flat, 0.1)
+    for separate, flattened in ((nets[0], nets[1]), (targets[0], targets[1])):
+        for a, b in zip(separate.parameters(), flattened.parameters()):
+            torch.testing.assert_close(a, b)
+    assert flat.grad.abs().sum() > 0
+    torch.testing.assert_close(flat.grad, torch.cat([p.grad.reshape(-1) for p in nets[0].parameters()]))
+
+
 def test_replay_buffer_wraps_and_returns_what_was_stored():
     rb = td3fg.ReplayBuffer(3, 2, 1, "cpu")
     for i in range(5):
