@@ -498,8 +498,9 @@ def flat_parameters(module, grads=True):
     """Make MODULE's parameters views into one flat tensor, and (with grads) their .grad views into one flat
     gradient; return the flat tensor. Adam then updates one tensor, a soft update is one lerp and zeroing the
     gradients one fill, instead of an op (and its Python) per weight and bias: the same arithmetic in fewer
-    calls, which is what a small network's update on a CPU is short of. Backward adds into the views in place;
-    zero them with `flat.grad.zero_()`, as zero_grad(set_to_none=True) would cut them loose."""
+    calls, and on a CPU an update of networks this small is bound by its calls, not its arithmetic. Backward
+    adds into the views in place; zero them with `flat.grad.zero_()` (zero_grad(set_to_none=True) would cut
+    them loose). The module works as before: forward, state_dict and load_state_dict see the views."""
     params = list(module.parameters())
     flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
     flat.grad = torch.zeros_like(flat) if grads else None
@@ -965,6 +966,7 @@ def train(args):
     critic = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
     critic_target = TwinCritic(obs_dim, act_dim, args.hidden_sizes, num_critics).to(device)
     generator = Actor(obs_dim, act_dim, args.hidden_sizes, low, high).to(device) if uses_generator else None
+    # each network's weights as one flat tensor: one-op Adam steps, target updates and gradient zeroing
     actor_params, critic_params = flat_parameters(actor), flat_parameters(critic)
     actor_target_params = flat_parameters(actor_target, grads=False) if actor_target is not None else None
     critic_target_params = flat_parameters(critic_target, grads=False)
