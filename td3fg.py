@@ -845,6 +845,9 @@ def write_eval_csv(path, rows):
     os.replace(tmp, path)
 
 
+CHECKPOINT_FORMAT = 2  # 2: optimizer states of flat parameter tensors (flat_parameters); 1: one per weight
+
+
 def save_checkpoint(path, state):
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
@@ -940,6 +943,10 @@ def train(args):
         except Exception as e:
             raise UserError(f"--resume {run_dir}: checkpoint.pt cannot be read ({type(e).__name__}); "
                             f"it may be truncated: start the run again") from None
+        if ckpt.get("format", 1) != CHECKPOINT_FORMAT:
+            raise UserError(f"--resume {run_dir}: checkpoint.pt has format {ckpt.get('format', 1)}, this "
+                            f"td3fg.py reads {CHECKPOINT_FORMAT}: finish the run with the td3fg.py that "
+                            f"started it (its commit is in args.json) or start it again")
         if ckpt["step"] >= args.total_timesteps:
             print(f"{run_dir} has already run {ckpt['step']} of --total-timesteps {args.total_timesteps} steps")
             return run_dir
@@ -1185,7 +1192,7 @@ def train(args):
                   + loss_text, flush=True)
             if args.save_model:
                 save_checkpoint(run_dir / "checkpoint.pt", {
-                    "step": step, **{key: module.state_dict() for key, module in nets.items()},
+                    "format": CHECKPOINT_FORMAT, "step": step, **{key: module.state_dict() for key, module in nets.items()},
                     "log_alpha": log_alpha.detach(), "replay_buffer": rb.state_dict(),
                     "torch_rng": torch.get_rng_state(), "sample_rng": sample_rng.get_state(),
                     "np_rng": np_rng.bit_generator.state, "env_state": get_env_state(env),

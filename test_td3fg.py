@@ -840,6 +840,21 @@ def test_resume_of_a_truncated_checkpoint_is_refused_and_changes_nothing(tmp_pat
     assert listing(run_dir) == before
 
 
+def test_resume_of_a_checkpoint_of_another_format_is_refused_and_changes_nothing(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "200", "--eval-every", "200")
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["format"] == td3fg.CHECKPOINT_FORMAT
+    del ckpt["format"]  # as written before formats were numbered
+    torch.save(ckpt, run_dir / "checkpoint.pt")
+    before = listing(run_dir)
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--resume", str(run_dir), "--total-timesteps", "400"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has format 1, this td3fg.py reads 2" in err
+    assert listing(run_dir) == before
+
+
 def test_resume_with_changed_flags_needs_force_and_a_new_budget_keeps_tmax(tmp_path, capsys):
     run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "200", "--eval-every", "200")
     before = listing(run_dir)
