@@ -827,17 +827,22 @@ def listing(folder):
     return sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in folder.iterdir())
 
 
-def test_resume_of_a_truncated_checkpoint_is_refused_and_changes_nothing(tmp_path, capsys):
-    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "400", "--eval-every", "200")
-    data = (run_dir / "checkpoint.pt").read_bytes()
-    (run_dir / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+def refused_resume(run_dir, capsys):
+    """Resume RUN_DIR, expecting a refusal; check that it is one line, exit code 2, and changes nothing."""
     before = listing(run_dir)
     with pytest.raises(SystemExit) as exit_info:
         td3fg.main(["--resume", str(run_dir), "--total-timesteps", "600"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "checkpoint.pt cannot be read" in err
-    assert listing(run_dir) == before
+    assert len(err.splitlines()) == 1 and listing(run_dir) == before
+    return err
+
+
+def test_resume_of_a_truncated_checkpoint_is_refused_and_changes_nothing(tmp_path, capsys):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "400", "--eval-every", "200")
+    data = (run_dir / "checkpoint.pt").read_bytes()
+    (run_dir / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    assert "checkpoint.pt cannot be read" in refused_resume(run_dir, capsys)
 
 
 def test_resume_of_a_checkpoint_of_another_format_is_refused_and_changes_nothing(tmp_path, capsys):
@@ -846,13 +851,7 @@ def test_resume_of_a_checkpoint_of_another_format_is_refused_and_changes_nothing
     assert ckpt["format"] == td3fg.CHECKPOINT_FORMAT
     del ckpt["format"]  # as written before formats were numbered
     torch.save(ckpt, run_dir / "checkpoint.pt")
-    before = listing(run_dir)
-    with pytest.raises(SystemExit) as exit_info:
-        td3fg.main(["--resume", str(run_dir), "--total-timesteps", "400"])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "has format 1, this td3fg.py reads 2" in err
-    assert listing(run_dir) == before
+    assert "has format 1, this td3fg.py reads 2" in refused_resume(run_dir, capsys)
 
 
 def test_resume_with_changed_flags_needs_force_and_a_new_budget_keeps_tmax(tmp_path, capsys):
