@@ -960,15 +960,17 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
         td3fg.write_eval_csv(d / "eval.csv", [td3fg.eval_row(1000 * (i + 1), r, 0.0, 0.5, None)
                                               for i, r in enumerate(returns)])
         (d / "generator.json").write_text(json.dumps({"return_mean": 10.0 * seed}))
-        (d / "args.json").write_text(json.dumps({"args": {"env_id": HAMMER}}))  # normalized from its D4RL scores
+        # env_id: normalized scores from its D4RL references; total_timesteps: Tmax, for the eps x BC column
+        (d / "args.json").write_text(json.dumps({"args": {"env_id": HAMMER, "total_timesteps": 4000}}))
         (d / "stdout.log").write_text("".join(
             f"step {1000 * (i + 1):>8} |   90 steps/s | return {r:9.1f} +-     0.0 | success  50% | "
             f"qf_loss 1.0 actor_loss 0.5 bc_loss {0.1 * (i + 1):.3g} q1 {100 * (i + 1)}\n" for i, r in enumerate(returns)))
     benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out")])
     assert (tmp_path / "out" / "hammer.png").stat().st_size > 1000
     out = capsys.readouterr().out.splitlines()
-    assert "| hammer__td3fg__s2 | 4k, 8, 50% | 8, 50% | 0.4 -> 0.4 | 400 -> 400 |" in out
-    assert "| hammer__td3fg__s0 | 2k, 5, 50% | 4, 50% | 0.2 -> 0.4 | 200 -> 400 |" in out
+    # the last column: eps x BC distance at 3k, the one eval in [0.6, 1) Tmax: (1 - 3000 / 4000) * 0.3
+    assert "| hammer__td3fg__s2 | 4k, 8, 50% | 8, 50% | 0.4 -> 0.4 | 400 -> 400 | 0.075 |" in out
+    assert "| hammer__td3fg__s0 | 2k, 5, 50% | 4, 50% | 0.2 -> 0.4 | 200 -> 400 | 0.075 |" in out
     row = next(line for line in out if line.startswith("| hammer | td3fg")).strip("| ").split(" | ")
     assert row[:4] == ["hammer", "td3fg", "3", "4,000"]
     # per seed: final 4, 6, 8; mean of the last three evals 4, 5.67, 3.67; best 5, 6, 8

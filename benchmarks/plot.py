@@ -118,9 +118,10 @@ EVAL_LINE = re.compile(r"step\s+(\d+) .*return\s+(-?[\d.]+) .*success\s+(\d+)%.*
 
 def losses_table(roots):
     """Per run, from the eval lines of its stdout.log: the BC distance ||G(s) - pi(s)||^2 and the critic's
-    mean Q1(s, pi(s)) on replay states at the best eval and at the last one (td3fg runs only)."""
+    mean Q1(s, pi(s)) on replay states at the best eval and at the last one, and eps(t) times the BC distance
+    (the BC term of Eq. 9), its median over the evals from 60% of Tmax to just before Tmax (td3fg runs only)."""
     lines = ["| run | best eval: step, return, success | last eval | BC distance at best -> last | "
-             "mean Q1 at best -> last |", "|---|---|---|---|---|"]
+             "mean Q1 at best -> last | eps x BC distance, 0.6-0.95 Tmax |", "|---|---|---|---|---|---|"]
     for root in roots:
         for log in sorted(Path(root).glob("*/stdout.log")):
             rows = []
@@ -129,10 +130,16 @@ def losses_table(roots):
                 if "bc_loss" in losses:
                     rows.append((int(m[1]), float(m[2]), int(m[3]), losses["bc_loss"], losses.get("q1")))
             if rows:
+                args = json.loads((log.parent / "args.json").read_text())["args"]
+                t_max, floor = args.get("t_max") or args["total_timesteps"], args.get("bc_floor") or 0.0
+                eps = lambda t: 1.0 if args.get("schedule") == "constant" else max(td3fg.linear_decay(t, t_max), floor)
+                bc_term = [eps(t) * bc for t, _, _, bc, _ in rows if 0.6 * t_max <= t < t_max
+                           and args.get("bc_loss") is not False]  # --no-bc-loss logs the distance, not a term
                 best, last = max(rows, key=lambda r: r[1]), rows[-1]
                 q = lambda r: "–" if r[4] is None else f"{r[4]:.0f}"
                 lines.append(f"| {log.parent.name} | {best[0] // 1000}k, {best[1]:.0f}, {best[2]}% | {last[1]:.0f}, "
-                             f"{last[2]}% | {best[3]:.3g} -> {last[3]:.3g} | {q(best)} -> {q(last)} |")
+                             f"{last[2]}% | {best[3]:.3g} -> {last[3]:.3g} | {q(best)} -> {q(last)} | "
+                             + (f"{np.median(bc_term):.3f} |" if bc_term else "– |"))
     return "\n".join(lines)
 
 
