@@ -1192,7 +1192,8 @@ def train(args):
                   + loss_text, flush=True)
             if args.save_model:
                 save_checkpoint(run_dir / "checkpoint.pt", {
-                    "format": CHECKPOINT_FORMAT, "step": step, **{key: module.state_dict() for key, module in nets.items()},
+                    "format": CHECKPOINT_FORMAT, "step": step,
+                    **{key: module.state_dict() for key, module in nets.items()},
                     "log_alpha": log_alpha.detach(), "replay_buffer": rb.state_dict(),
                     "torch_rng": torch.get_rng_state(), "sample_rng": sample_rng.get_state(),
                     "np_rng": np_rng.bit_generator.state, "env_state": get_env_state(env),

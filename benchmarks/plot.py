@@ -8,7 +8,7 @@ the mean over seeds with a 95% bootstrap band. Prints a markdown table per group
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
 interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
 generator's own score. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
-last eval, read from its stdout.log.
+last eval, and the BC term eps(t) x BC distance before Tmax, read from its stdout.log and args.json.
 """
 
 import argparse
