@@ -646,8 +646,8 @@ class Weights:
 
 
 def schedule(t, t_max, t1, t2, explore_floor=0.0, bc_floor=0.0):
-    """The four weights at env step t. The floors are this project's cure for the late collapse (README);
-    at 0 they leave the paper's schedule as it is."""
+    """The four weights at env step t. The floors are this project's answer to the collapse at eps = 0
+    (results/README.md: they remove it, not the earlier swings); at 0 they leave the paper's schedule as it is."""
     alpha = max(linear_decay(t, t1), explore_floor)
     beta = linear_decay(t, t2)
     eps = max(linear_decay(t, t_max), bc_floor)
