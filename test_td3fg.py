@@ -961,7 +961,8 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
                                               for i, r in enumerate(returns)])
         (d / "generator.json").write_text(json.dumps({"return_mean": 10.0 * seed}))
         # env_id: normalized scores from its D4RL references; total_timesteps: Tmax, for the eps x BC column
-        (d / "args.json").write_text(json.dumps({"args": {"env_id": HAMMER, "total_timesteps": 4000}}))
+        saved = {"env_id": HAMMER, "total_timesteps": 4000, "eval_every": 1000}
+        (d / "args.json").write_text(json.dumps({"args": saved}))
         (d / "stdout.log").write_text("".join(
             f"step {1000 * (i + 1):>8} |   90 steps/s | return {r:9.1f} +-     0.0 | success  50% | "
             f"qf_loss 1.0 actor_loss 0.5 bc_loss {0.1 * (i + 1):.3g} q1 {100 * (i + 1)}\n" for i, r in enumerate(returns)))

@@ -116,6 +116,15 @@ def table(groups):
 EVAL_LINE = re.compile(r"step\s+(\d+) .*return\s+(-?[\d.]+) .*success\s+(\d+)%.*\| (qf_loss.*)$")
 
 
+def run_args(run_dir):
+    """A run's args.json as td3fg.py resolved them: today's defaults for flags an older version did not save,
+    then the derived values (Tmax, T1, T2, ...) filled in by td3fg.check_args."""
+    args = argparse.Namespace(**{**vars(td3fg.make_parser().parse_args([])),
+                                 **json.loads((run_dir / "args.json").read_text())["args"]})
+    td3fg.check_args(args, set())
+    return args
+
+
 def losses_table(roots):
     """Per run, from the eval lines of its stdout.log: the BC distance ||G(s) - pi(s)||^2 and the critic's
     mean Q1(s, pi(s)) on replay states at the best eval and at the last one, and eps(t) times the BC distance
@@ -130,11 +139,11 @@ def losses_table(roots):
                 if "bc_loss" in losses:
                     rows.append((int(m[1]), float(m[2]), int(m[3]), losses["bc_loss"], losses.get("q1")))
             if rows:
-                args = json.loads((log.parent / "args.json").read_text())["args"]
-                t_max, floor = args.get("t_max") or args["total_timesteps"], args.get("bc_floor") or 0.0
-                eps = lambda t: 1.0 if args.get("schedule") == "constant" else max(td3fg.linear_decay(t, t_max), floor)
-                bc_term = [eps(t) * bc for t, _, _, bc, _ in rows if 0.6 * t_max <= t < t_max
-                           and args.get("bc_loss") is not False]  # --no-bc-loss logs the distance, not a term
+                # the BC term of Eq. (9) under the run's own schedule; eps is 0 throughout with --no-bc-loss,
+                # which logs the distance without training on it
+                args = run_args(log.parent)
+                eps = [td3fg.td3fg_weights(t, args).eps for t, *_ in rows]
+                bc_term = [e * r[3] for e, r in zip(eps, rows) if e > 0 and 0.6 * args.t_max <= r[0] < args.t_max]
                 best, last = max(rows, key=lambda r: r[1]), rows[-1]
                 q = lambda r: "–" if r[4] is None else f"{r[4]:.0f}"
                 lines.append(f"| {log.parent.name} | {best[0] // 1000}k, {best[1]:.0f}, {best[2]}% | {last[1]:.0f}, "
