@@ -140,7 +140,8 @@ def make_parser():
     # TD3fG: scheduled actor loss, Eq. (9)
     add("--q-norm", action=argparse.BooleanOptionalAction, default=True,
         help="divide the Q term of Eq. (9) by the batch's detached mean |Q| (--no-q-norm: Eq. (9) as written)")
-    add("--bc-floor", type=float, default=0.0, help="lower bound on the BC weight eps(t); delta = 1 - eps")
+    add("--bc-floor", type=float, default=0.25,
+        help="lower bound on the BC weight eps(t); delta = 1 - eps (0: the paper's schedule, eps reaches 0 at Tmax)")
     # TD3fG ablations, Section VII
     add("--q-filter", action="store_true", help="BC term only where Q1(s, G(s)) > Q1(s, pi(s)), Eq. (13)")
     add("--demo-replay", type=int, default=0, metavar="N",
@@ -647,7 +648,8 @@ class Weights:
 
 def schedule(t, t_max, t1, t2, explore_floor=0.0, bc_floor=0.0):
     """The four weights at env step t. The floors are this project's answer to the collapse at eps = 0
-    (results/README.md: they remove it, not the earlier swings); at 0 they leave the paper's schedule as it is."""
+    (results/README.md: they remove it, not the earlier swings): --bc-floor is 0.25 by default, and at 0 both
+    leave the paper's schedule as it is."""
     alpha = max(linear_decay(t, t1), explore_floor)
     beta = linear_decay(t, t2)
     eps = max(linear_decay(t, t_max), bc_floor)

@@ -486,7 +486,7 @@ def test_resume_refuses_changed_flags(tmp_path, capsys):
     run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "200", "--eval-every", "200")
     with pytest.raises(SystemExit):
         td3fg.main(["--resume", str(run_dir), "--bc-floor", "0.3"])
-    assert "--bc-floor 0.3 (saved 0.0)" in capsys.readouterr().err
+    assert "--bc-floor 0.3 (saved 0.25)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
@@ -740,6 +740,16 @@ def test_ablation_switches_change_only_their_weight():
         assert vars(td3fg.td3fg_weights(t, a)) == {**vars(full), **changed}
 
 
+def test_the_default_eps_stops_at_the_bc_floor_and_bc_floor_0_is_the_papers_schedule():
+    for flags, eps_end in (([], 0.25), (["--bc-floor", "0"], 0.0)):
+        args = td3fg.make_parser().parse_args(flags)
+        td3fg.check_args(args, set())
+        w = td3fg.td3fg_weights(args.t_max, args)
+        assert (w.eps, w.delta) == (eps_end, 1.0 - eps_end)
+        w = td3fg.td3fg_weights(args.t_max // 2, args)  # above the floor, the paper's linear decay
+        assert (w.eps, w.delta) == (0.5, 0.5)
+
+
 @pytest.mark.parametrize("argv, expected", [
     ([], (0.005, 3e-4, 3e-4)), (["--algo", "td3"], (0.005, 3e-4, 3e-4)),
     (["--algo", "ddpgfd"], (0.001, 1e-4, 1e-3)), (["--algo", "sacfd"], (0.001, 1e-4, 1e-3)),  # DDPG's rates
@@ -860,7 +870,7 @@ def test_resume_with_changed_flags_needs_force_and_a_new_budget_keeps_tmax(tmp_p
     with pytest.raises(SystemExit):
         td3fg.main(["--resume", str(run_dir), "--bc-floor", "0.3", "--gamma", "0.9"])
     err = capsys.readouterr().err
-    assert "--bc-floor 0.3 (saved 0.0), --gamma 0.9 (saved 0.99)" in err and "--force" in err
+    assert "--bc-floor 0.3 (saved 0.25), --gamma 0.9 (saved 0.99)" in err and "--force" in err
     assert listing(run_dir) == before
     td3fg.main(["--resume", str(run_dir), "--total-timesteps", "400", "--eval-every", "100"])
     saved = json.loads((run_dir / "args.json").read_text())["args"]
