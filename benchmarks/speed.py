@@ -10,11 +10,18 @@
     batch, env, torch threads and number of steps, one critic update per env step from the first step, in
     alternating repeats. Prints env steps/s (= critic updates/s) of each, the ratios b/a and c/a with their
     spread over the repeats, and an estimate of hours per 1M steps on each of the five envs.
+
+    python benchmarks/speed.py --probes        # what limits the loop on this machine; about 30 seconds
+
+`--probes` times instead the three things that bound the loop here (README, Speed): copying a tensor that
+fits in a core's L2 cache against one that does not, the twin critics' 256x256 batched matmul with one and
+two threads in fp32 and with --bf16's precision, and a message to a second process and back.
 """
 
 import argparse
 import contextlib
 import io
+import multiprocessing
 import re
 import sys
 import tempfile
@@ -132,6 +139,49 @@ def env_rate(env_id, steps=2000):
     return steps / (time.time() - start)
 
 
+def per_call_us(fn, seconds=0.5):
+    fn()
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        fn()
+        calls += 1
+    return (time.perf_counter() - start) / calls * 1e6
+
+
+def echo(conn):
+    while conn.recv() is not None:
+        conn.send(np.zeros(46))
+
+
+def probes():
+    torch.set_num_threads(1)
+    print(f"probes, torch {torch.__version__}")
+    print("| probe | us per call | rate |\n|---|---|---|")
+    for mb in (0.5, 4, 16):
+        src = torch.randn(int(mb * 2**18))
+        dst = torch.empty_like(src)
+        us = per_call_us(lambda: dst.copy_(src))
+        print(f"| copy {mb} MB, 1 thread | {us:.0f} | {2 * mb / 1024 / (us * 1e-6):.0f} GB/s |")
+    x, w = torch.randn(2, 256, 256), torch.randn(2, 256, 256)
+    before = torch.backends.mkldnn.matmul.fp32_precision
+    for precision in ("ieee", "bf16"):
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            torch.backends.mkldnn.matmul.fp32_precision = precision
+            us = per_call_us(lambda: torch.bmm(x, w))
+            print(f"| bmm 2x256x256 @ 2x256x256, {precision}, {threads} thread(s) | {us:.0f} | "
+                  f"{2 * 2 * 256**3 / (us * 1e-6) / 1e9:.0f} GFLOP/s |")
+    torch.backends.mkldnn.matmul.fp32_precision = before
+    here, there = multiprocessing.Pipe()
+    worker = multiprocessing.Process(target=echo, args=(there,), daemon=True)
+    worker.start()
+    action = np.zeros(26, np.float32)
+    us = per_call_us(lambda: (here.send(action), here.recv()))
+    print(f"| send an action to another process, receive an observation | {us:.0f} | round trip |")
+    here.send(None)
+    worker.join()
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env-id", default="AdroitHandHammer-v1")
@@ -140,7 +190,10 @@ def main():
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--torch-threads", type=int, default=0, help="0: torch's default, for every loop")
+    p.add_argument("--probes", action="store_true", help="time what bounds the loop here, not the loops")
     args = p.parse_args()
+    if args.probes:
+        return probes()
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
     print(f"{args.env_id}, {args.hidden}x{args.hidden}, batch {args.batch_size}, {args.steps} steps x "
