@@ -970,8 +970,9 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
         td3fg.write_eval_csv(d / "eval.csv", [td3fg.eval_row(1000 * (i + 1), r, 0.0, 0.5, None)
                                               for i, r in enumerate(returns)])
         (d / "generator.json").write_text(json.dumps({"return_mean": 10.0 * seed}))
-        # env_id: normalized scores from its D4RL references; total_timesteps: Tmax, for the eps x BC column
-        saved = {"env_id": HAMMER, "total_timesteps": 4000, "eval_every": 1000}
+        # env_id: normalized scores from its D4RL references; total_timesteps: Tmax, and bc_floor (saved by every
+        # td3fg.py run), for the eps x BC column
+        saved = {"env_id": HAMMER, "total_timesteps": 4000, "eval_every": 1000, "bc_floor": 0.0}
         (d / "args.json").write_text(json.dumps({"args": saved}))
         (d / "stdout.log").write_text("".join(
             f"step {1000 * (i + 1):>8} |   90 steps/s | return {r:9.1f} +-     0.0 | success  50% | "
