@@ -11,6 +11,11 @@
     alternating repeats. Prints env steps/s (= critic updates/s) of each, the ratios b/a and c/a with their
     spread over the repeats, and an estimate of hours per 1M steps on each of the five envs.
 
+    python benchmarks/speed.py --side-by-side  # two runs at a time, one torch thread each; about 4 minutes
+
+`--side-by-side` times the machine's throughput the way benchmarks/sweep.py uses it for seeds: two copies
+of each loop at once in two processes (seeds 0 and 1), one torch thread each, and adds their env steps/s.
+
     python benchmarks/speed.py --probes        # what limits the loop on this machine; about 30 seconds
 
 `--probes` times instead the three things that bound the loop here (README, Speed): copying a tensor that
@@ -127,6 +132,25 @@ def td3fg_loop(env_id, steps, hidden, batch_size, seed=0, extra=()):
     return float(re.search(r"\|\s+([\d.]+) steps/s", out.getvalue())[1])
 
 
+def side_by_side(sizes, loop, processes=2):
+    """Run LOOP (a name in loops(*SIZES)) in PROCESSES processes at once, one torch thread each, seeds 0,
+    1, ...; return the sum of their env steps/s."""
+    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: no OpenMP state forked from this one
+    with ctx.Pool(processes) as pool:
+        return sum(pool.starmap(run_one, [(sizes, loop, seed) for seed in range(processes)]))
+
+
+def run_one(sizes, loop, seed):
+    torch.set_num_threads(1)
+    return loops(*sizes, seed=seed)[loop]()
+
+
+def loops(env_id, steps, hidden, batch_size, seed=0):
+    return {"reference": lambda: reference_loop(env_id, steps, hidden, batch_size, seed),
+            "td3fg.py": lambda: td3fg_loop(env_id, steps, hidden, batch_size, seed),
+            "td3fg.py --bf16": lambda: td3fg_loop(env_id, steps, hidden, batch_size, seed, extra=["--bf16"])}
+
+
 def env_rate(env_id, steps=2000):
     env = td3fg.make_env(env_id)
     env.reset(seed=0)
@@ -190,35 +214,40 @@ def main():
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--torch-threads", type=int, default=0, help="0: torch's default, for every loop")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="two processes of each loop at once, one torch thread each: the machine's throughput")
     p.add_argument("--probes", action="store_true", help="time what bounds the loop here, not the loops")
     args = p.parse_args()
     if args.probes:
         return probes()
+    sizes = (args.env_id, args.steps, args.hidden, args.batch_size)
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
+    how = ("2 processes at once, 1 torch thread each" if args.side_by_side
+           else f"{torch.get_num_threads()} torch threads")
     print(f"{args.env_id}, {args.hidden}x{args.hidden}, batch {args.batch_size}, {args.steps} steps x "
-          f"{args.repeats} repeats, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
-    loops = {"reference": lambda: reference_loop(args.env_id, args.steps, args.hidden, args.batch_size),
-             "td3fg.py": lambda: td3fg_loop(args.env_id, args.steps, args.hidden, args.batch_size),
-             "td3fg.py --bf16": lambda: td3fg_loop(args.env_id, args.steps, args.hidden, args.batch_size,
-                                                   extra=["--bf16"])}
-    rates = {name: [] for name in loops}
+          f"{args.repeats} repeats, {how}, torch {torch.__version__}")
+    rates = {name: [] for name in loops(*sizes)}
     for _ in range(args.repeats):  # alternate, so that a slow moment of the machine hits all loops alike
-        for name, loop in loops.items():
-            rates[name].append(loop())
+        for name, loop in loops(*sizes).items():
+            rates[name].append(side_by_side(sizes, name) if args.side_by_side else loop())
     ref = np.array(rates["reference"])
-    print("| loop | env steps/s (= critic updates/s) | ratio to reference (min–max over repeats) |")
+    total = ", both processes" if args.side_by_side else ""
+    print(f"| loop | env steps/s{total} (= critic updates/s) | ratio to reference (min–max over repeats) |")
     print("|---|---|---|")
     for name, r in rates.items():
         ratio = np.array(r) / ref
         print(f"| {name} | {np.mean(r):.0f} ({min(r):.0f}–{max(r):.0f}) | {ratio.mean():.2f} "
               f"({ratio.min():.2f}–{ratio.max():.2f}) |")
     # hours per 1M steps: the learner's time per step (from Hammer) plus each env's own simulation time
+    per_run = 2 if args.side_by_side else 1
     hammer_env = env_rate(args.env_id)
-    print("\n| env | env alone steps/s | est. hours per 1M steps: reference / td3fg.py / --bf16 |\n|---|---|---|")
+    what = " of each of two runs at once" if args.side_by_side else ""
+    print(f"\n| env | env alone steps/s | est. hours per 1M steps{what}: reference / td3fg.py / --bf16 |"
+          "\n|---|---|---|")
     for env_id in td3fg.DEFAULT_DATASETS:
         sim = hammer_env if env_id == args.env_id else env_rate(env_id)
-        hours = [1e6 * (1 / np.mean(r) - 1 / hammer_env + 1 / sim) / 3600 for r in rates.values()]
+        hours = [1e6 * (per_run / np.mean(r) - 1 / hammer_env + 1 / sim) / 3600 for r in rates.values()]
         print(f"| {env_id} | {sim:.0f} | " + " / ".join(f"{h:.1f}" for h in hours) + " |")
 
 
