@@ -53,7 +53,8 @@ DEFAULT_DATASETS = {
     "Walker2d-v5": "local/walker2d/weak-v0",
     "Ant-v5": "local/ant/weak-v0",
 }
-EVAL_CSV_FIELDS = ["step", "return_mean", "return_std", "success", "normalized", "wall_time"]
+EVAL_CSV_FIELDS = ["step", "return_mean", "return_std", "success", "normalized", "q1_start", "value_start",
+                   "wall_time"]
 
 
 class UserError(Exception):
@@ -787,23 +788,51 @@ def q_filter_mask(q1_generator, q1_policy):
 # ---------------------------------------------------------------------------------------------------------
 # Evaluation
 # ---------------------------------------------------------------------------------------------------------
-def evaluate(policy, env, episodes, seed, device):
+def evaluate(policy, env, episodes, seed, device, critic=None, gamma=0.99):
     """Deterministic episodes from reset seeds seed, seed+1, ...: the same start states at every
-    evaluation. Success: Adroit's info["success"] at any step of the episode."""
-    returns, successes = [], []
+    evaluation. Success: Adroit's info["success"] at any step of the episode. Returns the mean and std of
+    the episodes' returns, the success rate, and, with a CRITIC, the mean of Q1(s0, pi(s0)) over the start
+    states and of the policy's true discounted value there (value_of_start), else (None, None)."""
+    returns, successes, q_starts, values = [], [], [], []
+    act = lambda o: policy(torch.as_tensor(o, dtype=torch.float32, device=device))
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
-        ret, success, done = 0.0, False, False
+        if critic is not None:
+            with torch.inference_mode():
+                s0 = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
+                q_starts.append(float(critic(s0, act(s0), num_critics=1)))
+        ret, success, done, rewards = 0.0, False, False, []
         while not done:
             with torch.inference_mode():
-                action = policy(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+                action = act(obs).cpu().numpy()
             obs, reward, terminated, truncated, info = env.step(action)
             ret += float(reward)
+            rewards.append(float(reward))
             success |= bool(info.get("success", False))
             done = terminated or truncated
         returns.append(ret)
         successes.append(success)
-    return float(np.mean(returns)), float(np.std(returns)), float(np.mean(successes))
+        if critic is not None:
+            values.append(value_of_start(rewards, truncated and not terminated, env, act, obs, gamma))
+    q_start = float(np.mean(q_starts)) if critic is not None else None
+    value = float(np.mean(values)) if critic is not None else None
+    return float(np.mean(returns)), float(np.std(returns)), float(np.mean(successes)), q_start, value
+
+
+def value_of_start(rewards, truncated, env, act, obs, gamma, tail=0.01):
+    """The discounted return sum_t gamma^t r_t of an episode from its start state: the value that the
+    critic's Q1(s0, pi(s0)) estimates, so the two side by side show its over- or underestimation (as in
+    the TD3 paper's Fig. 1). The critic's targets bootstrap through a time limit, so it estimates the return
+    of the policy as if the episode went on; a truncated episode is therefore continued, with the same
+    policy, until gamma^t < TAIL (459 steps at gamma 0.99: Adroit's 200-step episodes leave out 13 % of the
+    weight otherwise). The extra steps count only here, not in the episode's return or success."""
+    while truncated and gamma ** len(rewards) >= tail:
+        with torch.inference_mode():
+            action = act(obs).cpu().numpy()
+        obs, reward, terminated, _, _ = env.step(action)
+        rewards.append(float(reward))
+        truncated = not terminated
+    return float(np.sum(np.power(gamma, np.arange(len(rewards))) * np.array(rewards)))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -1086,7 +1115,8 @@ def train(args):
             start_time = time.time()
             bc_final_loss = train_generator(generator, as_tensor(demos["obs"]), as_tensor(demos["actions"]),
                                             args.bc_steps, args.bc_batch_size, args.bc_lr, sample_rng)
-            g_mean, g_std, g_success = evaluate(generator, eval_env, args.eval_episodes, args.seed + 100, device)
+            g_mean, g_std, g_success, _, _ = evaluate(generator, eval_env, args.eval_episodes, args.seed + 100,
+                                                      device)
             g_norm = normalized_score(g_mean, ref_scores)
             print(f"generator: {len(demos['returns'])} demos (return {demos['returns'].mean():.1f}), "
                   f"BC loss {bc_final_loss:.4f} after {args.bc_steps} steps ({time.time() - start_time:.0f}s); "
@@ -1179,15 +1209,20 @@ def train(args):
                 writer.add_scalar(f"schedule/{name}", value, step)
         if is_eval:
             sps = (step - step_clock_start) / (time.time() - step_clock)
-            ret_mean, ret_std, success = evaluate(actor, eval_env, args.eval_episodes, args.seed + 100, device)
+            ret_mean, ret_std, success, q_start, value_start = evaluate(
+                actor, eval_env, args.eval_episodes, args.seed + 100, device,
+                critic=None if algo == "sacfd" else critic, gamma=args.gamma)  # SAC's Q adds entropy: no match
             norm = normalized_score(ret_mean, ref_scores)
-            eval_rows.append(eval_row(step, ret_mean, ret_std, success, norm))
+            eval_rows.append(eval_row(step, ret_mean, ret_std, success, norm, q_start, value_start))
             write_eval_csv(run_dir / "eval.csv", eval_rows)
             writer.add_scalar("eval/return", ret_mean, step)
             writer.add_scalar("eval/success", success, step)
             writer.add_scalar("charts/SPS", sps, step)
             if norm is not None:
                 writer.add_scalar("eval/normalized", norm, step)
+            if q_start is not None:  # the critic's estimate at the start states against the true value
+                writer.add_scalar("eval/q1_start", q_start, step)
+                writer.add_scalar("eval/value_start", value_start, step)
             loss_text = " ".join(f"{k} {v.item():.3g}" for k, v in losses.items())
             print(f"step {step:>8} | {sps:5.0f} steps/s | return {ret_mean:9.1f} +- {ret_std:7.1f} | "
                   f"success {success:4.0%} | " + (f"normalized {norm:6.1f} | " if norm is not None else "")
@@ -1208,9 +1243,11 @@ def train(args):
     return run_dir
 
 
-def eval_row(step, ret_mean, ret_std, success, norm):
+def eval_row(step, ret_mean, ret_std, success, norm, q_start=None, value_start=None):
+    blank = lambda x: "" if x is None else x
     return {"step": step, "return_mean": ret_mean, "return_std": ret_std, "success": success,
-            "normalized": "" if norm is None else norm, "wall_time": time.time()}
+            "normalized": blank(norm), "q1_start": blank(q_start), "value_start": blank(value_start),
+            "wall_time": time.time()}
 
 
 def check_finite(losses, step, run_dir):

@@ -343,6 +343,24 @@ def test_short_run_writes_eval_csv_tensorboard_and_args(tmp_path, capsys):
     assert commit is None or re.fullmatch(r"[0-9a-f]{40}(\+changes)?", commit)
     out = capsys.readouterr().out
     assert "generator:" in out and "BC loss" in out and out.count("steps/s") == 3
+    assert all(np.isfinite(float(r["q1_start"])) and np.isfinite(float(r["value_start"])) for r in rows)
+
+
+class Forever:
+    """An env stepped past its end: +1 a step, never terminates (what a time-limited episode would go on to)."""
+
+    def step(self, action):
+        return np.zeros(3), 1.0, False, True, {}
+
+
+def test_value_of_start_is_the_discounted_return_and_goes_on_past_a_time_limit():
+    act = lambda obs: torch.zeros(1)
+    # a terminated episode: its own discounted rewards, nothing added
+    assert td3fg.value_of_start([1.0, 2.0, 4.0], False, Forever(), act, np.zeros(3), 0.5) == 1 + 1 + 1
+    # a truncated one goes on until gamma^t < 1 %: +1 for ever is worth 1 / (1 - gamma) = 100, within 1 %
+    rewards = [1.0] * 200
+    value = td3fg.value_of_start(rewards, True, Forever(), act, np.zeros(3), 0.99)
+    assert len(rewards) == 459 and 0.99 * 100 < value < 100  # 0.99^458 >= 0.01 > 0.99^459
 
 
 def test_replay_stores_real_final_obs_and_termination_not_truncation(tmp_path):
@@ -790,7 +808,12 @@ def test_td3_and_sac_learn_pendulum(tmp_path, algo, steps, extra):
              "--eval-every", steps, "--eval-episodes", "5", "--hidden-sizes", "64", "64", "--batch-size", "128",
              "--torch-threads", "1", "--runs-dir", str(tmp_path), "--run-name", algo, "--no-save-model", *extra]
     td3fg.main(flags)
-    final = float(read_csv(tmp_path / algo / "eval.csv")[-1]["return_mean"])
+    last = read_csv(tmp_path / algo / "eval.csv")[-1]
+    final = float(last["return_mean"])
+    if algo == "sacfd":  # SAC's Q also counts entropy bonuses: no return to hold it against
+        assert last["q1_start"] == last["value_start"] == ""
+    else:  # the critic has learned the sign and the order of the start states' value (-109 against -178)
+        assert 0.25 < float(last["q1_start"]) / float(last["value_start"]) < 4
     env = td3fg.make_env("Pendulum-v1")
     random_return = np.mean([random_episode(env, seed) for seed in range(100, 105)])
     assert random_return < -900 and final > random_return + 500
