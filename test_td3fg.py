@@ -1014,6 +1014,21 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
     assert 4 <= low <= 6 <= high <= 8  # the bootstrap interval of the final returns
     norm = " / ".join(f"{td3fg.normalized_score(x, (-274.856578, 12794.134825156867)):.1f}" for x in (6, 40 / 9, 19 / 3))
     assert row[7:] == ["6", "50%", "50%", norm, "10"]  # IQM, success final and last 3, D4RL-normalized, generator
+    assert not (tmp_path / "out" / "hammer-critic.png").exists()  # no q1_start in these runs: no critic check
+
+
+def test_plot_sets_the_critics_estimate_beside_the_true_value(tmp_path, capsys):
+    import benchmarks.plot
+
+    d = tmp_path / "door__td3fg__s0"
+    d.mkdir()
+    # (return, success, Q1(s0), true value): the critic overestimates 2x, then 4x as the policy fails
+    evals = [(10.0, 0.5, 200.0, 100.0), (30.0, 0.9, 600.0, 300.0), (5.0, 0.0, 400.0, 100.0)]
+    td3fg.write_eval_csv(d / "eval.csv", [td3fg.eval_row(1000 * (i + 1), r, 0.0, succ, None, q, v)
+                                          for i, (r, succ, q, v) in enumerate(evals)])
+    benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out")])
+    assert (tmp_path / "out" / "door-critic.png").stat().st_size > 1000
+    assert "| door__td3fg__s0 | 2k, 90%, 600 / 300 | 0%, 400 / 100 | 2.00 |" in capsys.readouterr().out
 
 
 def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(tmp_path, capsys):

@@ -8,7 +8,9 @@ the mean over seeds with a 95% bootstrap band. Prints a markdown table per group
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
 interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
 generator's own score. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
-last eval, and the BC term eps(t) x BC distance before Tmax, read from its stdout.log and args.json.
+last eval, and the BC term eps(t) x BC distance before Tmax, read from its stdout.log and args.json. For
+runs whose eval.csv has the critic check (q1_start, value_start), also <out>/<env>-critic.png and a table of
+the critic's estimate at the eval start states against the policy's true discounted value there.
 """
 
 import argparse
@@ -31,7 +33,8 @@ def read_run(run_dir):
     with open(run_dir / "eval.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     run = {k: np.array([float(r[k]) for r in rows]) for k in ("step", "return_mean", "success")}
-    run["normalized"] = np.array([float(r["normalized"] or "nan") for r in rows])
+    for key in ("normalized", "q1_start", "value_start"):  # blank where not measured (older runs: no column)
+        run[key] = np.array([float(r.get(key) or "nan") for r in rows])
     if np.isnan(run["normalized"]).all() and (run_dir / "args.json").exists():
         # a run that loaded no demos (TD3): the D4RL scores of the shipped dataset for its env
         env_id = json.loads((run_dir / "args.json").read_text())["args"]["env_id"]
@@ -192,6 +195,57 @@ def plot(groups, out_dir):
     return written
 
 
+def has_critic_check(runs):
+    return any(np.isfinite(r["q1_start"]).any() for r in runs.values())
+
+
+def critic_plot(groups, out_dir):
+    """Per env, <out>/<env>-critic.png: each run's Q1(s0, pi(s0)) at the eval start states against the true
+    discounted value there (td3fg.value_of_start), and its success rate, eval by eval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for env in sorted({env for (env, _), runs in groups.items() if has_critic_check(runs)}):
+        fig, (ax_q, ax_succ) = plt.subplots(1, 2, figsize=(11, 4))
+        for (e, config), runs in sorted(groups.items()):
+            for seed, r in sorted(runs.items()) if e == env else ():
+                line, = ax_q.plot(r["step"], r["q1_start"], label=f"{config} s{seed}: critic's Q1(s0, pi(s0))")
+                ax_q.plot(r["step"], r["value_start"], "--", color=line.get_color(), label="   true value")
+                ax_succ.plot(r["step"], r["success"], color=line.get_color(), label=f"{config} s{seed}")
+        ax_q.set_ylabel("value of the eval start states")
+        ax_succ.set_ylabel("eval success rate")
+        for ax in (ax_q, ax_succ):
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        fig.suptitle(f"{env}: the critic's estimate against the policy's discounted return, at each eval")
+        fig.tight_layout()
+        path = Path(out_dir) / f"{env}-critic.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def critic_table(groups):
+    """Per run with the critic check: Q1(s0) against the true value at its best eval and at its last, and
+    their ratio's median over the evals (1 = an unbiased critic)."""
+    lines = ["| run | best eval: step, success, Q1(s0) / true value | last eval: success, Q1(s0) / true value | "
+             "median of Q1(s0) / true value over the evals |", "|---|---|---|---|"]
+    for (env, config), runs in sorted(groups.items()):
+        for seed, r in sorted(runs.items()) if has_critic_check(runs) else ():
+            ok = np.isfinite(r["q1_start"])
+            q, v, step, success = r["q1_start"][ok], r["value_start"][ok], r["step"][ok], r["success"][ok]
+            best, last = int(np.argmax(r["return_mean"][ok])), len(q) - 1
+            at = lambda i: f"{success[i]:.0%}, {q[i]:.0f} / {v[i]:.0f}"
+            lines.append(f"| {env}__{config}__s{seed} | {step[best] / 1000:.0f}k, {at(best)} | {at(last)} | "
+                         f"{np.median(q / v):.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description="Learning curves and a results table from td3fg.py runs.")
     p.add_argument("roots", nargs="+", help="folders holding run folders <env>__<config>__s<seed>/")
@@ -201,11 +255,14 @@ def main(argv=None):
     if not groups:
         raise SystemExit(f"plot.py: error: no <env>__<config>__s<seed>/eval.csv under {', '.join(args.roots)}")
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    for path in plot(groups, args.out):
+    for path in plot(groups, args.out) + critic_plot(groups, args.out):
         print(f"wrote {path}")
     print(table(groups))
     print()
     print(losses_table(args.roots))
+    if any(has_critic_check(runs) for runs in groups.values()):
+        print()
+        print(critic_table(groups))
 
 
 if __name__ == "__main__":
