@@ -11,7 +11,7 @@
     alternating repeats. Prints env steps/s (= critic updates/s) of each, the ratios b/a and c/a with their
     spread over the repeats, and an estimate of hours per 1M steps on each of the five envs.
 
-    python benchmarks/speed.py --side-by-side  # two runs at a time, one torch thread each; about 4 minutes
+    python benchmarks/speed.py --side-by-side  # two runs at a time, one torch thread each; about 3 minutes
 
 `--side-by-side` times the machine's throughput the way benchmarks/sweep.py uses it for seeds: two copies
 of each loop at once in two processes (seeds 0 and 1), one torch thread each, and adds their env steps/s.
