@@ -1028,7 +1028,7 @@ def test_plot_sets_the_critics_estimate_beside_the_true_value(tmp_path, capsys):
                                           for i, (r, succ, q, v) in enumerate(evals)])
     benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out")])
     assert (tmp_path / "out" / "door-critic.png").stat().st_size > 1000
-    assert "| door__td3fg__s0 | 2k, 90%, 600 / 300 | 0%, 400 / 100 | 2.00 |" in capsys.readouterr().out
+    assert "| door__td3fg__s0 | 2k, 90%, 600 / 300 | 0%, 400 / 100 | 3 of 3 |" in capsys.readouterr().out
 
 
 def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(tmp_path, capsys):

@@ -231,10 +231,10 @@ def critic_plot(groups, out_dir):
 
 
 def critic_table(groups):
-    """Per run with the critic check: Q1(s0) against the true value at its best eval and at its last, and
-    their ratio's median over the evals (1 = an unbiased critic)."""
+    """Per run with the critic check: Q1(s0) against the true value at its best eval and at its last, and at
+    how many evals the critic's estimate was above the truth (overestimation)."""
     lines = ["| run | best eval: step, success, Q1(s0) / true value | last eval: success, Q1(s0) / true value | "
-             "median of Q1(s0) / true value over the evals |", "|---|---|---|---|"]
+             "evals with Q1(s0) above the true value |", "|---|---|---|---|"]
     for (env, config), runs in sorted(groups.items()):
         for seed, r in sorted(runs.items()) if has_critic_check(runs) else ():
             ok = np.isfinite(r["q1_start"])
@@ -242,7 +242,7 @@ def critic_table(groups):
             best, last = int(np.argmax(r["return_mean"][ok])), len(q) - 1
             at = lambda i: f"{success[i]:.0%}, {q[i]:.0f} / {v[i]:.0f}"
             lines.append(f"| {env}__{config}__s{seed} | {step[best] / 1000:.0f}k, {at(best)} | {at(last)} | "
-                         f"{np.median(q / v):.2f} |")
+                         f"{np.sum(q > v)} of {len(q)} |")
     return "\n".join(lines)
 
 
