@@ -1035,9 +1035,11 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
     import benchmarks.plot
 
     results = td3fg.PROJECT_DIR / "results"
-    benchmarks.plot.main([str(results / "runs"), "--out", str(tmp_path)])
-    printed = capsys.readouterr().out
     readme = (results / "README.md").read_text()
-    for marker in ("<!-- main table -->", "<!-- losses table -->"):
-        table = readme.split(marker)[1].split("<!-- end -->")[0].strip()
-        assert table and table in printed, marker
+    for root, markers in (("runs", ("<!-- main table -->", "<!-- losses table -->")),
+                          ("q-bias/runs", ("<!-- critic table -->",))):
+        benchmarks.plot.main([str(results / root), "--out", str(tmp_path)])
+        printed = capsys.readouterr().out
+        for marker in markers:
+            table = readme.split(marker)[1].split("<!-- end -->")[0].strip()
+            assert table and table in printed, marker

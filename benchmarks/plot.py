@@ -215,7 +215,8 @@ def critic_plot(groups, out_dir):
                 line, = ax_q.plot(r["step"], r["q1_start"], label=f"{config} s{seed}: critic's Q1(s0, pi(s0))")
                 ax_q.plot(r["step"], r["value_start"], "--", color=line.get_color(), label="   true value")
                 ax_succ.plot(r["step"], r["success"], color=line.get_color(), label=f"{config} s{seed}")
-        ax_q.set_ylabel("value of the eval start states")
+        ax_q.set_yscale("symlog", linthresh=100)  # linear within +-100, logarithmic beyond: DDPGfD's 1e4 beside 1e2
+        ax_q.set_ylabel("value of the eval start states (symlog)")
         ax_succ.set_ylabel("eval success rate")
         for ax in (ax_q, ax_succ):
             ax.set_xlabel("env steps")
