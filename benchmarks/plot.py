@@ -162,15 +162,33 @@ def band(curves):
     return tuple(np.array(x) for x in zip(*stats))
 
 
-def plot(groups, out_dir):
+def save_figures(envs, draw, out_dir, suffix=""):
+    """Per env, <out>/<env><suffix>.png: two panels side by side over env steps, filled by
+    draw(env, left, right), which returns the figure's title."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     written = []
-    for env in sorted({env for env, _ in groups}):
-        fig, (ax_ret, ax_succ) = plt.subplots(1, 2, figsize=(11, 4))
+    for env in envs:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        title = draw(env, *axes)
+        for ax in axes:
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+        fig.suptitle(title)
+        fig.tight_layout()
+        path = Path(out_dir) / f"{env}{suffix}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def plot(groups, out_dir):
+    """Per env: eval return and success rate, the mean over seeds with a 95% bootstrap band, per config."""
+    def draw(env, ax_ret, ax_succ):
         for (e, config), runs in sorted(groups.items()):
             if e != env:
                 continue
@@ -182,17 +200,10 @@ def plot(groups, out_dir):
                 ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
         ax_ret.set_ylabel("eval return")
         ax_succ.set_ylabel("eval success rate")
-        for ax in (ax_ret, ax_succ):
-            ax.set_xlabel("env steps")
-            ax.grid(alpha=0.3)
         ax_ret.legend(fontsize=8)
-        fig.suptitle(f"{env}: mean over seeds, 95% bootstrap band")
-        fig.tight_layout()
-        path = Path(out_dir) / f"{env}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
-    return written
+        return f"{env}: mean over seeds, 95% bootstrap band"
+
+    return save_figures(sorted({env for env, _ in groups}), draw, out_dir)
 
 
 def has_critic_check(runs):
@@ -202,14 +213,7 @@ def has_critic_check(runs):
 def critic_plot(groups, out_dir):
     """Per env, <out>/<env>-critic.png: each run's Q1(s0, pi(s0)) at the eval start states against the true
     discounted value there (td3fg.value_of_start), and its success rate, eval by eval."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    for env in sorted({env for (env, _), runs in groups.items() if has_critic_check(runs)}):
-        fig, (ax_q, ax_succ) = plt.subplots(1, 2, figsize=(11, 4))
+    def draw(env, ax_q, ax_succ):
         for (e, config), runs in sorted(groups.items()):
             for seed, r in sorted(runs.items()) if e == env else ():
                 line, = ax_q.plot(r["step"], r["q1_start"], label=f"{config} s{seed}: critic's Q1(s0, pi(s0))")
@@ -218,17 +222,12 @@ def critic_plot(groups, out_dir):
         ax_q.set_yscale("symlog", linthresh=100)  # linear within +-100, logarithmic beyond: DDPGfD's 1e4 beside 1e2
         ax_q.set_ylabel("value of the eval start states (symlog)")
         ax_succ.set_ylabel("eval success rate")
-        for ax in (ax_q, ax_succ):
-            ax.set_xlabel("env steps")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-        fig.suptitle(f"{env}: the critic's estimate against the policy's discounted return, at each eval")
-        fig.tight_layout()
-        path = Path(out_dir) / f"{env}-critic.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
-    return written
+        ax_q.legend(fontsize=7)
+        ax_succ.legend(fontsize=7)
+        return f"{env}: the critic's estimate against the policy's discounted return, at each eval"
+
+    envs = sorted({env for (env, _), runs in groups.items() if has_critic_check(runs)})
+    return save_figures(envs, draw, out_dir, suffix="-critic")
 
 
 def critic_table(groups):
