@@ -1026,9 +1026,14 @@ def test_plot_sets_the_critics_estimate_beside_the_true_value(tmp_path, capsys):
     evals = [(10.0, 0.5, 200.0, 100.0), (30.0, 0.9, 600.0, 300.0), (5.0, 0.0, 400.0, 100.0)]
     td3fg.write_eval_csv(d / "eval.csv", [td3fg.eval_row(1000 * (i + 1), r, 0.0, succ, None, q, v)
                                           for i, (r, succ, q, v) in enumerate(evals)])
+    older = tmp_path / "door__td3fg__s1"  # the same config's seed from before the check: left out of it
+    older.mkdir()
+    td3fg.write_eval_csv(older / "eval.csv", [td3fg.eval_row(1000 * (i + 1), 1.0, 0.0, 0.0, None) for i in range(3)])
     benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out")])
     assert (tmp_path / "out" / "door-critic.png").stat().st_size > 1000
-    assert "| door__td3fg__s0 | 2k, 90%, 600 / 300 | 0%, 400 / 100 | 3 of 3 |" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| door__td3fg__s0 | 2k, 90%, 600 / 300 | 0%, 400 / 100 | 3 of 3 |" in out
+    assert "door__td3fg__s1 |" not in out.split("evals with Q1(s0) above the true value")[1]
 
 
 def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(tmp_path, capsys):

@@ -206,19 +206,24 @@ def plot(groups, out_dir):
     return save_figures(sorted({env for env, _ in groups}), draw, out_dir)
 
 
-def has_critic_check(runs):
-    return any(np.isfinite(r["q1_start"]).any() for r in runs.values())
+def has_critic_check(run):
+    return bool(np.isfinite(run["q1_start"]).any())
+
+
+def critic_checked(groups, env=None):
+    """(env, config, seed, run) of every run with the critic check (older runs have none), of ENV or all."""
+    return [(e, config, seed, r) for (e, config), runs in sorted(groups.items()) for seed, r in sorted(runs.items())
+            if has_critic_check(r) and env in (None, e)]
 
 
 def critic_plot(groups, out_dir):
     """Per env, <out>/<env>-critic.png: each run's Q1(s0, pi(s0)) at the eval start states against the true
     discounted value there (td3fg.value_of_start), and its success rate, eval by eval."""
     def draw(env, ax_q, ax_succ):
-        for (e, config), runs in sorted(groups.items()):
-            for seed, r in sorted(runs.items()) if e == env else ():
-                line, = ax_q.plot(r["step"], r["q1_start"], label=f"{config} s{seed}: critic's Q1(s0, pi(s0))")
-                ax_q.plot(r["step"], r["value_start"], "--", color=line.get_color(), label="   true value")
-                ax_succ.plot(r["step"], r["success"], color=line.get_color(), label=f"{config} s{seed}")
+        for _, config, seed, r in critic_checked(groups, env):
+            line, = ax_q.plot(r["step"], r["q1_start"], label=f"{config} s{seed}: critic's Q1(s0, pi(s0))")
+            ax_q.plot(r["step"], r["value_start"], "--", color=line.get_color(), label="   true value")
+            ax_succ.plot(r["step"], r["success"], color=line.get_color(), label=f"{config} s{seed}")
         ax_q.set_yscale("symlog", linthresh=100)  # linear within +-100, logarithmic beyond: DDPGfD's 1e4 beside 1e2
         ax_q.set_ylabel("value of the eval start states (symlog)")
         ax_succ.set_ylabel("eval success rate")
@@ -226,7 +231,7 @@ def critic_plot(groups, out_dir):
         ax_succ.legend(fontsize=7)
         return f"{env}: the critic's estimate against the policy's discounted return, at each eval"
 
-    envs = sorted({env for (env, _), runs in groups.items() if has_critic_check(runs)})
+    envs = sorted({env for env, *_ in critic_checked(groups)})
     return save_figures(envs, draw, out_dir, suffix="-critic")
 
 
@@ -235,14 +240,13 @@ def critic_table(groups):
     how many evals the critic's estimate was above the truth (overestimation)."""
     lines = ["| run | best eval: step, success, Q1(s0) / true value | last eval: success, Q1(s0) / true value | "
              "evals with Q1(s0) above the true value |", "|---|---|---|---|"]
-    for (env, config), runs in sorted(groups.items()):
-        for seed, r in sorted(runs.items()) if has_critic_check(runs) else ():
-            ok = np.isfinite(r["q1_start"])
-            q, v, step, success = r["q1_start"][ok], r["value_start"][ok], r["step"][ok], r["success"][ok]
-            best, last = int(np.argmax(r["return_mean"][ok])), len(q) - 1
-            at = lambda i: f"{success[i]:.0%}, {q[i]:.0f} / {v[i]:.0f}"
-            lines.append(f"| {env}__{config}__s{seed} | {step[best] / 1000:.0f}k, {at(best)} | {at(last)} | "
-                         f"{np.sum(q > v)} of {len(q)} |")
+    for env, config, seed, r in critic_checked(groups):
+        ok = np.isfinite(r["q1_start"])
+        q, v, step, success = r["q1_start"][ok], r["value_start"][ok], r["step"][ok], r["success"][ok]
+        best, last = int(np.argmax(r["return_mean"][ok])), len(q) - 1
+        at = lambda i: f"{success[i]:.0%}, {q[i]:.0f} / {v[i]:.0f}"
+        lines.append(f"| {env}__{config}__s{seed} | {step[best] / 1000:.0f}k, {at(best)} | {at(last)} | "
+                     f"{np.sum(q > v)} of {len(q)} |")
     return "\n".join(lines)
 
 
@@ -260,7 +264,7 @@ def main(argv=None):
     print(table(groups))
     print()
     print(losses_table(args.roots))
-    if any(has_critic_check(runs) for runs in groups.values()):
+    if critic_checked(groups):
         print()
         print(critic_table(groups))
 
