@@ -801,16 +801,15 @@ def evaluate(policy, env, episodes, seed, device, critic=None, gamma=0.99):
             with torch.inference_mode():
                 s0 = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
                 q_starts.append(float(critic(s0, act(s0), num_critics=1)))
-        ret, success, done, rewards = 0.0, False, False, []
+        success, done, rewards = False, False, []
         while not done:
             with torch.inference_mode():
                 action = act(obs).cpu().numpy()
             obs, reward, terminated, truncated, info = env.step(action)
-            ret += float(reward)
             rewards.append(float(reward))
             success |= bool(info.get("success", False))
             done = terminated or truncated
-        returns.append(ret)
+        returns.append(sum(rewards))  # before value_of_start extends REWARDS past the time limit
         successes.append(success)
         if critic is not None:
             values.append(value_of_start(rewards, truncated and not terminated, env, act, obs, gamma))
