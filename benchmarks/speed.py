@@ -227,9 +227,10 @@ def main():
            else f"{torch.get_num_threads()} torch threads")
     print(f"{args.env_id}, {args.hidden}x{args.hidden}, batch {args.batch_size}, {args.steps} steps x "
           f"{args.repeats} repeats, {how}, torch {torch.__version__}")
-    rates = {name: [] for name in loops(*sizes)}
+    timed = loops(*sizes)
+    rates = {name: [] for name in timed}
     for _ in range(args.repeats):  # alternate, so that a slow moment of the machine hits all loops alike
-        for name, loop in loops(*sizes).items():
+        for name, loop in timed.items():
             rates[name].append(side_by_side(sizes, name) if args.side_by_side else loop())
     ref = np.array(rates["reference"])
     total = ", both processes" if args.side_by_side else ""
