@@ -56,7 +56,15 @@ def dataset_stats(dataset):
 
 
 def refuse_existing(out_id, overwrite):
-    """Checked before any long download or rollout, and again just before writing."""
+    """Checked before any long download or rollout, and again just before writing: a malformed id, or one
+    that exists without --overwrite."""
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    try:
+        parse_dataset_id(out_id)
+    except (ValueError, TypeError):  # minari 0.5 raises TypeError for an id without its "-vN"
+        raise UserError(f"--out {out_id!r} is not a Minari dataset id: NAMESPACE/NAME-vN, "
+                        f"e.g. local/hammer/mine-v0") from None
     if (td3fg.data_root() / out_id).exists() and not overwrite:
         raise UserError(f"{out_id!r} already exists under {td3fg.data_root()}; pass --overwrite to replace it")
 

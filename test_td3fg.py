@@ -641,6 +641,8 @@ def test_demos_collect_writes_episodes_that_match_a_rerollout(data_root, tmp_pat
     (["subsample", "local/door/weak-v0", "--episodes", "101", "--out", "local/x/y-v0"], "more than the 100"),
     (["subsample", "local/door/weak-v0", "--episodes", "0", "--out", "local/x/y-v0"], "must be positive"),
     (["collect", "--checkpoint", "nowhere/checkpoint.pt", "--out", "local/x/y-v0"], "not a td3fg.py checkpoint"),
+    (["collect", "--checkpoint", "nowhere/checkpoint.pt", "--out", "local/x/y"], "not a Minari dataset id"),
+    (["subsample", "local/door/weak-v0", "--out", "local/x/y z-v0"], "not a Minari dataset id"),
 ])
 def test_demos_bad_input_leaves_nothing_behind(data_root, capsys, argv, message):
     before = sorted(p.relative_to(data_root) for p in data_root.rglob("*"))
