@@ -189,14 +189,14 @@ def save_figures(envs, draw, out_dir, suffix=""):
 def plot(groups, out_dir):
     """Per env: eval return and success rate, the mean over seeds with a 95% bootstrap band, per config."""
     def draw(env, ax_ret, ax_succ):
-        for (e, config), runs in sorted(groups.items()):
-            if e != env:
-                continue
+        configs = [(config, runs) for (e, config), runs in sorted(groups.items()) if e == env]
+        for i, (config, runs) in enumerate(configs):
             common = min(len(r["step"]) for r in runs.values())
             steps = next(iter(runs.values()))["step"][:common]
+            style = dict(color=f"C{i % 10}", linestyle=("-", "--", ":")[i // 10 % 3])  # 10 colours, then dashed
             for ax, key in ((ax_ret, "return_mean"), (ax_succ, "success")):
                 mean, low, high = band([r[key][:common] for r in runs.values()])
-                line, = ax.plot(steps, mean, label=f"{config} ({len(runs)} seeds)")
+                line, = ax.plot(steps, mean, label=f"{config} ({len(runs)} seeds)", **style)
                 ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
         ax_ret.set_ylabel("eval return")
         ax_succ.set_ylabel("eval success rate")
