@@ -193,7 +193,7 @@ def plot(groups, out_dir):
         for i, (config, runs) in enumerate(configs):
             common = min(len(r["step"]) for r in runs.values())
             steps = next(iter(runs.values()))["step"][:common]
-            style = dict(color=f"C{i % 10}", linestyle=("-", "--", ":")[i // 10 % 3])  # 10 colours, then dashed
+            style = dict(color=f"C{i % 10}", linestyle=("-", "--", ":")[i // 10 % 3])  # 10 colours, then dashed, then dotted
             for ax, key in ((ax_ret, "return_mean"), (ax_succ, "success")):
                 mean, low, high = band([r[key][:common] for r in runs.values()])
                 line, = ax.plot(steps, mean, label=f"{config} ({len(runs)} seeds)", **style)
