@@ -974,6 +974,12 @@ def test_sweep_runs_the_grid_skips_finished_runs_and_resumes_stopped_ones(tmp_pa
     assert sorted(p.name for p in published.iterdir()) == ["args.json", "eval.csv", "generator.json", "stdout.log"]
     assert sweep.main(sweep_args(tmp_path)) == 0
     assert "4 runs finished, 0 to run" in capsys.readouterr().out
+    # runs published but missing from --runs-dir (run on another machine) are not run again over their copy
+    shutil.rmtree(tmp_path / "runs")
+    before = (published / "eval.csv").read_text()
+    assert sweep.main(sweep_args(tmp_path, "--publish", str(tmp_path / "published"))) == 0
+    assert "0 runs finished, 0 to run, 4 skipped as finished in" in capsys.readouterr().out
+    assert not (tmp_path / "runs").exists() and (published / "eval.csv").read_text() == before
 
 
 def test_sweep_on_ray_if_installed(tmp_path):

@@ -6,7 +6,9 @@
 
 Each run is a separate `td3fg.py` process writing runs-dir/<env>__<config>__s<seed>/ (its stdout in
 stdout.log there). A run whose eval.csv already reaches the budget is skipped; one with a checkpoint is
-continued with --resume; so the same command, run again after any interruption, finishes the grid. Runs go
+continued with --resume; so the same command, run again after any interruption, finishes the grid. With
+`--publish DIR`, a run that DIR already holds finished is skipped too (it was run elsewhere, or its run folder
+was deleted): running it again would overwrite its published copy. Runs go
 `--parallel` at a time (default: one per core) with `--threads-per-run` torch threads each, or to a Ray
 cluster with `--ray-address` (Ray is optional and not in requirements.txt). `--publish DIR` copies each
 finished run's small files (eval.csv, args.json, generator.json, stdout.log; no checkpoints) to DIR.
@@ -95,11 +97,16 @@ def publish(run_dir, dest):
 
 def main(argv=None):
     args = make_parser().parse_args(argv)
-    todo, done = [], []
+    todo, done, published = [], [], []
     for run_dir, run_argv in jobs(args):
         cmd = command(run_dir, run_argv, args.total_timesteps)
+        if cmd and args.publish and finished(Path(args.publish) / run_dir.name, args.total_timesteps):
+            published.append(run_dir.name)  # never overwrite a finished published run
+            continue
         (todo if cmd else done).append((run_dir, cmd))
-    print(f"{len(done)} runs finished, {len(todo)} to run")
+    print(f"{len(done)} runs finished, {len(todo)} to run" + (
+        f", {len(published)} skipped as finished in {args.publish} (delete them there to run them again): "
+        + ", ".join(published) if published else ""))
     if args.dry_run:
         for run_dir, cmd in todo:
             print(shlex.join(cmd))
