@@ -218,17 +218,22 @@ def critic_checked(groups, env=None):
 
 def critic_plot(groups, out_dir):
     """Per env, <out>/<env>-critic.png: each run's Q1(s0, pi(s0)) at the eval start states against the true
-    discounted value there (td3fg.value_of_start), and its success rate, eval by eval."""
+    discounted value there (td3fg.value_of_start), and its success rate, eval by eval; a colour per config
+    (one legend entry per config, not per run: a legend per run outgrows the figure)."""
     def draw(env, ax_q, ax_succ):
+        colours = {}
         for _, config, seed, r in critic_checked(groups, env):
-            line, = ax_q.plot(r["step"], r["q1_start"], label=f"{config} s{seed}: critic's Q1(s0, pi(s0))")
-            ax_q.plot(r["step"], r["value_start"], "--", color=line.get_color(), label="   true value")
-            ax_succ.plot(r["step"], r["success"], color=line.get_color(), label=f"{config} s{seed}")
+            label = None if config in colours else config
+            colour = colours.setdefault(config, f"C{len(colours) % 10}")
+            ax_q.plot(r["step"], r["q1_start"], color=colour, label=label)
+            ax_q.plot(r["step"], r["value_start"], "--", color=colour)
+            ax_succ.plot(r["step"], r["success"], color=colour, label=label)
+        ax_q.plot([], [], "k-", label="critic's Q1(s0, pi(s0))")
+        ax_q.plot([], [], "k--", label="true value")
         ax_q.set_yscale("symlog", linthresh=100)  # linear within +-100, logarithmic beyond: DDPGfD's 1e4 beside 1e2
         ax_q.set_ylabel("value of the eval start states (symlog)")
         ax_succ.set_ylabel("eval success rate")
         ax_q.legend(fontsize=7)
-        ax_succ.legend(fontsize=7)
         return f"{env}: the critic's estimate against the policy's discounted return, at each eval"
 
     envs = sorted({env for env, *_ in critic_checked(groups)})
