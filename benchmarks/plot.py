@@ -222,7 +222,7 @@ def critic_plot(groups, out_dir):
     (one legend entry per config, not per run: a legend per run outgrows the figure)."""
     def draw(env, ax_q, ax_succ):
         colours = {}
-        for _, config, seed, r in critic_checked(groups, env):
+        for _, config, _, r in critic_checked(groups, env):
             label = None if config in colours else config
             colour = colours.setdefault(config, f"C{len(colours) % 10}")
             ax_q.plot(r["step"], r["q1_start"], color=colour, label=label)

@@ -104,9 +104,9 @@ def main(argv=None):
             published.append(run_dir.name)  # never overwrite a finished published run
             continue
         (todo if cmd else done).append((run_dir, cmd))
-    print(f"{len(done)} runs finished, {len(todo)} to run" + (
-        f", {len(published)} skipped as finished in {args.publish} (delete them there to run them again): "
-        + ", ".join(published) if published else ""))
+    skipped = (f", {len(published)} skipped as finished in {args.publish} (delete them there to run them "
+               f"again): {', '.join(published)}" if published else "")
+    print(f"{len(done)} runs finished, {len(todo)} to run{skipped}")
     if args.dry_run:
         for run_dir, cmd in todo:
             print(shlex.join(cmd))
