@@ -177,7 +177,7 @@ def make_parser():
 
 
 def check_args(args, given):
-    """Values argparse cannot check alone; `given` holds the flags the user set (those not at their default).
+    """Values argparse cannot check alone; `given` holds the flags on the command line.
     Fills in the derived defaults (t_max, t1, t2, tau, learning rates) so that args.json records the values
     the run used."""
     if args.total_timesteps <= 0:
@@ -232,10 +232,13 @@ def flag(name):
     return name.replace("_", "-")
 
 
-def given_flags(parser, args):
-    """The flags whose value differs from the parser's default."""
-    defaults = vars(parser.parse_args([]))
-    return {k for k, v in vars(args).items() if v != defaults[k]}
+def given_flags(argv):
+    """The flags on the command line, also those given at their default value (so that `--resume RUN
+    --total-timesteps 1000000` extends a shorter run to the default budget)."""
+    probe = make_parser()
+    not_given = object()
+    probe.set_defaults(**dict.fromkeys(vars(probe.parse_args([])), not_given))
+    return {k for k, v in vars(probe.parse_args(argv)).items() if v is not not_given}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -884,7 +887,7 @@ def save_checkpoint(path, state):
     os.replace(tmp, path)  # atomic: a kill during the write leaves the previous checkpoint intact
 
 
-def resume_args(parser, args, run_dir):
+def resume_args(parser, args, given, run_dir):
     """The saved args of RUN_DIR. A flag given now that differs from them is refused, unless it only sets
     the budget or logging (RESUMABLE) or --force is given."""
     path = Path(run_dir) / "args.json"
@@ -894,7 +897,6 @@ def resume_args(parser, args, run_dir):
         saved = json.loads(path.read_text())["args"]
     except (ValueError, KeyError) as e:
         raise UserError(f"--resume {run_dir}: args.json cannot be read ({type(e).__name__})") from None
-    given = given_flags(parser, args)
     changed = sorted(k for k in given if k not in RESUMABLE and args_differ(getattr(args, k), saved.get(k)))
     if changed and not args.force:
         raise UserError(f"--resume {run_dir}: flags differ from its args.json: "
@@ -1262,9 +1264,9 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     try:
         args = parser.parse_args(argv)
-        given = given_flags(parser, args)
+        given = given_flags(argv)
         if args.resume:
-            args = resume_args(parser, args, args.resume)
+            args = resume_args(parser, args, given, args.resume)
         check_args(args, given)
         with flushed_denormals():
             train(args)

@@ -460,6 +460,7 @@ def stop_at_first_checkpoint(argv):
     (["--total-timesteps", "0"], "--total-timesteps must be positive"),
     # conflicting method flags and values out of range
     (["--algo", "td3", "--q-filter"], "--algo td3 does not use --q-filter"),
+    (["--algo", "td3", "--bc-floor", "0.25"], "--algo td3 does not use --bc-floor"),  # given at its default
     (["--algo", "sacfd", "--n-step", "5"], "--algo sacfd does not use --n-step"),
     (["--algo", "ddpgfd", "--policy-delay", "3"], "--algo ddpgfd does not use --policy-delay"),
     (["--algo", "td3fg", "--exploration-noise", "ou"], "--algo td3fg does not use --exploration-noise"),
@@ -505,6 +506,17 @@ def test_resume_refuses_changed_flags(tmp_path, capsys):
     with pytest.raises(SystemExit):
         td3fg.main(["--resume", str(run_dir), "--bc-floor", "0.3"])
     assert "--bc-floor 0.3 (saved 0.25)" in capsys.readouterr().err
+
+
+def test_resume_applies_flags_given_at_their_default_value(tmp_path):
+    # a run of 750 steps with --bc-floor 0, resumed to the default budget and the default floor
+    parser = td3fg.make_parser()
+    saved = vars(parser.parse_args(["--total-timesteps", "750", "--bc-floor", "0"]))
+    (tmp_path / "args.json").write_text(json.dumps({"args": saved}))
+    (tmp_path / "checkpoint.pt").touch()
+    argv = ["--resume", str(tmp_path), "--total-timesteps", "1000000", "--bc-floor", "0.25", "--force"]
+    args = td3fg.resume_args(parser, parser.parse_args(argv), td3fg.given_flags(argv), tmp_path)
+    assert args.total_timesteps == 1_000_000 and args.bc_floor == 0.25
 
 
 @pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
@@ -1050,7 +1062,8 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
     results = td3fg.PROJECT_DIR / "results"
     readme = (results / "README.md").read_text()
     for root, markers in (("runs", ("<!-- main table -->", "<!-- losses table -->")),
-                          ("q-bias/runs", ("<!-- critic table -->",))):
+                          ("q-bias/runs", ("<!-- critic table -->",)),
+                          ("1m", ("<!-- 1m table -->", "<!-- 1m critic table -->"))):
         benchmarks.plot.main([str(results / root), "--out", str(tmp_path)])
         printed = capsys.readouterr().out
         for marker in markers:
