@@ -1063,7 +1063,7 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
     readme = (results / "README.md").read_text()
     for root, markers in (("runs", ("<!-- main table -->", "<!-- losses table -->")),
                           ("q-bias/runs", ("<!-- critic table -->",)),
-                          ("1m", ("<!-- 1m table -->", "<!-- 1m critic table -->"))):
+                          ("1m", ("<!-- 1m table -->", "<!-- 1m losses table -->", "<!-- 1m critic table -->"))):
         benchmarks.plot.main([str(results / root), "--out", str(tmp_path)])
         printed = capsys.readouterr().out
         for marker in markers:
