@@ -89,7 +89,8 @@ def make_parser():
         help="td3fg; baselines: td3 (no demos), bc (the generator alone), bc-finetune, ddpgfd, sacfd")
     add("--env-id", default="AdroitHandHammer-v1", help="gymnasium environment id")
     add("--seed", type=int, default=0, help="seed of torch, numpy, the env and the demo subsample")
-    add("--total-timesteps", type=int, default=1_000_000, help="env steps to train (the paper gives no budget)")
+    add("--total-timesteps", type=int, default=100_000,
+        help="env steps to train (the paper gives no budget; why 100,000: README, Choices)")
     add("--t-max", type=int, default=None,
         help="Tmax of the schedules (default: --total-timesteps); kept when a resumed run gets a new budget")
     add("--run-name", default=None, help="folder name under --runs-dir (default: env__algo__seed__time)")
@@ -234,7 +235,7 @@ def flag(name):
 
 def given_flags(argv):
     """The flags on the command line, also those given at their default value (so that `--resume RUN
-    --total-timesteps 1000000` extends a shorter run to the default budget)."""
+    --total-timesteps 100000` extends a shorter run to the default budget)."""
     probe = make_parser()
     not_given = object()
     probe.set_defaults(**dict.fromkeys(vars(probe.parse_args([])), not_given))

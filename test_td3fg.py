@@ -468,8 +468,8 @@ def stop_at_first_checkpoint(argv):
     (["--algo", "td3", "--num-demos", "10"], "--algo td3 does not use --num-demos"),
     (["--algo", "td3", "--dataset", "local/hammer/weak-v0"], "--algo td3 uses no demonstrations"),
     (["--dataset", "none"], "--algo td3fg needs demonstrations"),
-    (["--t1", "0"], "--t1 must lie in (0, Tmax=1000000]"),
-    (["--t2", "2000000"], "--t2 must lie in (0, Tmax=1000000]"),
+    (["--t1", "0"], "--t1 must lie in (0, Tmax=100000]"),
+    (["--t2", "200000"], "--t2 must lie in (0, Tmax=100000]"),
     (["--num-demos", "0"], "--num-demos must be positive"),
     (["--num-demos", "-3"], "--num-demos must be positive"),
     (["--demo-replay", "30000"], "--demo-replay 30000 is more than the 20000 demo transitions"),
@@ -514,9 +514,9 @@ def test_resume_applies_flags_given_at_their_default_value(tmp_path):
     saved = vars(parser.parse_args(["--total-timesteps", "750", "--bc-floor", "0"]))
     (tmp_path / "args.json").write_text(json.dumps({"args": saved}))
     (tmp_path / "checkpoint.pt").touch()
-    argv = ["--resume", str(tmp_path), "--total-timesteps", "1000000", "--bc-floor", "0.25", "--force"]
+    argv = ["--resume", str(tmp_path), "--total-timesteps", "100000", "--bc-floor", "0.25", "--force"]
     args = td3fg.resume_args(parser, parser.parse_args(argv), td3fg.given_flags(argv), tmp_path)
-    assert args.total_timesteps == 1_000_000 and args.bc_floor == 0.25
+    assert args.total_timesteps == 100_000 and args.bc_floor == 0.25
 
 
 @pytest.mark.parametrize("env_id", sorted(td3fg.DEFAULT_DATASETS))
