@@ -1061,11 +1061,13 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
 
     results = td3fg.PROJECT_DIR / "results"
     readme = (results / "README.md").read_text()
-    for root, markers in (("runs", ("<!-- main table -->", "<!-- losses table -->")),
-                          ("q-bias/runs", ("<!-- critic table -->",)),
-                          ("1m", ("<!-- 1m table -->", "<!-- 1m losses table -->", "<!-- 1m critic table -->"))):
-        benchmarks.plot.main([str(results / root), "--out", str(tmp_path)])
-        printed = capsys.readouterr().out
+    for roots, markers in ((["runs"], ("<!-- main table -->", "<!-- losses table -->")),
+                           (["q-bias/runs"], ("<!-- critic table -->",)),
+                           (["1m"], ("<!-- 1m table -->", "<!-- 1m losses table -->", "<!-- 1m critic table -->")),
+                           (["runs", "more-seeds"], ("<!-- more-seeds table -->",))):
+        benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
+        printed = capsys.readouterr().out.splitlines()
         for marker in markers:
-            table = readme.split(marker)[1].split("<!-- end -->")[0].strip()
-            assert table and table in printed, marker
+            rows = readme.split(marker)[1].split("<!-- end -->")[0].strip().splitlines()
+            # each row exactly as printed; the more-seeds table quotes only some of plot.py's rows
+            assert rows and all(row in printed for row in rows), marker
