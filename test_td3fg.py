@@ -1061,13 +1061,18 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
 
     results = td3fg.PROJECT_DIR / "results"
     readme = (results / "README.md").read_text()
-    for roots, markers in ((["runs"], ("<!-- main table -->", "<!-- losses table -->")),
-                           (["q-bias/runs"], ("<!-- critic table -->",)),
-                           (["1m"], ("<!-- 1m table -->", "<!-- 1m losses table -->", "<!-- 1m critic table -->")),
-                           (["runs", "more-seeds"], ("<!-- more-seeds table -->",))):
+    # (roots, markers, whole): whole tables appear as printed; the more-seeds table quotes some of the rows
+    for roots, markers, whole in ((["runs"], ("<!-- main table -->", "<!-- losses table -->"), True),
+                                  (["q-bias/runs"], ("<!-- critic table -->",), True),
+                                  (["1m"], ("<!-- 1m table -->", "<!-- 1m losses table -->",
+                                            "<!-- 1m critic table -->"), True),
+                                  (["runs", "more-seeds"], ("<!-- more-seeds table -->",), False)):
         benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
-        printed = capsys.readouterr().out.splitlines()
+        printed = capsys.readouterr().out
         for marker in markers:
-            rows = readme.split(marker)[1].split("<!-- end -->")[0].strip().splitlines()
-            # each row exactly as printed; the more-seeds table quotes only some of plot.py's rows
-            assert rows and all(row in printed for row in rows), marker
+            table = readme.split(marker)[1].split("<!-- end -->")[0].strip()
+            if whole:
+                assert table and table in printed, marker
+            else:  # each row exactly as printed and in printed order (`in` on an iterator consumes it)
+                printed_lines = iter(printed.splitlines())
+                assert table and all(row in printed_lines for row in table.splitlines()), marker
