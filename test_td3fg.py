@@ -90,6 +90,21 @@ def test_ou_stationary_spread_and_reset():
     np.testing.assert_array_equal(td3fg.ou_reset(3, 0.5), [0.5, 0.5, 0.5])
 
 
+def test_ou_spread_over_an_adroit_episode_at_the_defaults():
+    # the figures of README's OU row: from its reset, 200 steps (an Adroit episode) at the default flags
+    args = td3fg.make_parser().parse_args([])
+    rng = np.random.default_rng(2)
+    x, stds = td3fg.ou_reset(20_000, args.ou_mu), []
+    for _ in range(200):
+        x = td3fg.ou_step(x, rng, args.ou_theta, args.ou_mu, args.ou_sigma, args.ou_dt)
+        stds.append(x.std())
+    r = 1 - args.ou_theta * args.ou_dt  # after k steps: var = sigma^2 dt (1 - r^(2k)) / (1 - r^2)
+    assert stds[-1] == pytest.approx(math.sqrt(args.ou_sigma**2 * args.ou_dt * (1 - r**400) / (1 - r**2)),
+                                     rel=0.02)
+    assert stds[-1] == pytest.approx(0.245, abs=0.005)  # at the episode's end
+    assert math.sqrt(np.mean(np.square(stds))) == pytest.approx(0.18, abs=0.005)  # RMS over the episode
+
+
 def test_ou_increments_are_gaussian_with_variance_sigma2_dt():
     rng = np.random.default_rng(1)
     x0 = np.zeros(100_000)
