@@ -255,8 +255,10 @@ def load_actor(checkpoint, env_id):
     if env_id and env_id != ckpt["env_id"]:
         raise UserError(f"--checkpoint {checkpoint} was trained on {ckpt['env_id']}, not {env_id}")
     env = td3fg.make_env(ckpt["env_id"], run_args["reward_correction"])
-    actor = td3fg.Actor(env.observation_space.shape[0], env.action_space.shape[0], run_args["hidden_sizes"],
-                        env.action_space.low, env.action_space.high)
+    # SACfD's actor is a squashed Gaussian; its forward() is the deterministic action tanh(mean), as evaluated
+    network = td3fg.GaussianActor if run_args["algo"] == "sacfd" else td3fg.Actor
+    actor = network(env.observation_space.shape[0], env.action_space.shape[0], run_args["hidden_sizes"],
+                    env.action_space.low, env.action_space.high)
     actor.load_state_dict(ckpt["actor"])
     return actor, env
 

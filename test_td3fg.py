@@ -661,6 +661,20 @@ def test_demos_collect_writes_episodes_that_match_a_rerollout(data_root, tmp_pat
     td3fg.load_demos("local/door/collected-v0", 2, 0, td3fg.make_env(DOOR))
 
 
+def test_demos_collect_rolls_out_a_sacfd_actor_deterministically(data_root, tmp_path):
+    run_dir = run(tmp_path, "--env-id", DOOR, "--algo", "sacfd", "--pretrain-steps", "5", "--num-demos", "5",
+                  "--total-timesteps", "300", "--eval-every", "300")
+    ckpt = str(run_dir / "checkpoint.pt")
+    demos.main(["collect", "--checkpoint", ckpt, "--episodes", "1", "--noise", "0.0", "--out",
+                "local/door/sac-v0"])
+    actor, env = demos.load_actor(ckpt, None)
+    assert isinstance(actor, td3fg.GaussianActor)
+    episode = next(td3fg.open_dataset("local/door/sac-v0").iterate_episodes())
+    with torch.no_grad():  # no noise: the actions are tanh(mean) of the trained actor, as its evaluation acts
+        expected = actor(torch.as_tensor(episode.observations[:-1], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(episode.actions, expected, atol=1e-5)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["stats", "local/none/here-v0"], "dataset 'local/none/here-v0' not found under"),
     (["subsample", "local/none/here-v0", "--out", "local/x/y-v0"], "not found under"),
