@@ -202,12 +202,18 @@ def check_args(args, given):
     for name in ("bc_floor", "explore_floor"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise UserError(f"--{flag(name)} must lie in [0, 1], got {getattr(args, name)}")
-    if args.eval_every <= 0 or args.eval_episodes <= 0:
-        raise UserError("--eval-every and --eval-episodes must be positive")
+    for name in ("eval_every", "eval_episodes", "log_every", "batch_size", "bc_batch_size", "policy_delay",
+                 "n_step"):
+        if getattr(args, name) < 1:
+            raise UserError(f"--{flag(name)} must be at least 1, got {getattr(args, name)}")
+    if min(args.hidden_sizes) < 1:
+        raise UserError(f"--hidden-sizes must be at least 1, got {args.hidden_sizes}")
+    if not 0.0 < args.gamma < 1.0:  # the critics bootstrap through time limits: at gamma = 1 no value is finite
+        raise UserError(f"--gamma must lie in (0, 1), got {args.gamma}")
+    if not 0.0 < args.tau <= 1.0:
+        raise UserError(f"--tau must lie in (0, 1], got {args.tau}")
     if args.demo_replay < 0:
         raise UserError(f"--demo-replay must be 0 or more, got {args.demo_replay}")
-    if args.n_step < 1:
-        raise UserError(f"--n-step must be at least 1, got {args.n_step}")
     # a flag of one method given to another is a mistake worth saying
     misplaced = [k for k in given if (k in TD3FG_ONLY and args.algo != "td3fg")
                  or (k in DDPGFD_ONLY and args.algo != "ddpgfd")

@@ -488,6 +488,13 @@ def stop_at_first_checkpoint(argv):
     (["--num-demos", "0"], "--num-demos must be positive"),
     (["--num-demos", "-3"], "--num-demos must be positive"),
     (["--demo-replay", "30000"], "--demo-replay 30000 is more than the 20000 demo transitions"),
+    (["--gamma", "1"], "--gamma must lie in (0, 1), got 1.0"),  # would never finish value_of_start
+    (["--tau", "0"], "--tau must lie in (0, 1], got 0.0"),
+    (["--policy-delay", "0"], "--policy-delay must be at least 1, got 0"),  # would divide by 0
+    (["--log-every", "0"], "--log-every must be at least 1, got 0"),
+    (["--eval-episodes", "0"], "--eval-episodes must be at least 1, got 0"),
+    (["--batch-size", "0"], "--batch-size must be at least 1, got 0"),
+    (["--hidden-sizes", "256", "0"], "--hidden-sizes must be at least 1, got [256, 0]"),
 ])
 def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as exit_info:
