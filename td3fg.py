@@ -212,8 +212,12 @@ def check_args(args, given):
         raise UserError(f"--gamma must lie in (0, 1), got {args.gamma}")
     if not 0.0 < args.tau <= 1.0:
         raise UserError(f"--tau must lie in (0, 1], got {args.tau}")
-    if args.demo_replay < 0:
-        raise UserError(f"--demo-replay must be 0 or more, got {args.demo_replay}")
+    for name in ("demo_replay", "bc_steps", "pretrain_steps", "learning_starts", "l2"):
+        if getattr(args, name) < 0:
+            raise UserError(f"--{flag(name)} must be 0 or more, got {getattr(args, name)}")
+    for name in ("actor_lr", "critic_lr", "bc_lr"):
+        if not getattr(args, name) > 0:
+            raise UserError(f"--{flag(name)} must be positive, got {getattr(args, name)}")
     # a flag of one method given to another is a mistake worth saying
     misplaced = [k for k in given if (k in TD3FG_ONLY and args.algo != "td3fg")
                  or (k in DDPGFD_ONLY and args.algo != "ddpgfd")
