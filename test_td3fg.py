@@ -1032,6 +1032,17 @@ def test_sweep_runs_the_grid_skips_finished_runs_and_resumes_stopped_ones(tmp_pa
     assert not (tmp_path / "runs").exists() and (published / "eval.csv").read_text() == before
 
 
+def test_sweep_takes_a_config_of_one_flag(tmp_path, capsys):
+    import benchmarks.sweep as sweep
+
+    # the docstring's own example: a FLAGS of one flag, which argparse would take for an option of sweep.py
+    assert sweep.main(["--envs", DOOR, "--seeds", "0", "--config", "plain", "", "--config", "paper", "--no-q-norm",
+                       "--runs-dir", str(tmp_path), "--dry-run"]) == 0
+    commands = capsys.readouterr().out.splitlines()[1:]
+    assert [c.split("--run-name ")[1] for c in commands] == ["door__plain__s0 --torch-threads 1",
+                                                             "door__paper__s0 --torch-threads 1 --no-q-norm"]
+
+
 def test_sweep_on_ray_if_installed(tmp_path):
     ray = pytest.importorskip("ray")
     try:

@@ -45,6 +45,17 @@ def make_parser():
     return p
 
 
+def config_flags_as_values(argv):
+    """argparse reads a FLAGS that starts with '-' and has no space (--config paper "--no-q-norm") as an
+    option of its own and stops; a space put before each --config's FLAGS makes it a value (shlex.split
+    drops the space again)."""
+    argv = list(argv)
+    for i in range(len(argv) - 2):
+        if argv[i] == "--config":
+            argv[i + 2] = " " + argv[i + 2]
+    return argv
+
+
 def short_env(env_id):
     return env_id.replace("AdroitHand", "").split("-")[0].lower()
 
@@ -96,7 +107,7 @@ def publish(run_dir, dest):
 
 
 def main(argv=None):
-    args = make_parser().parse_args(argv)
+    args = make_parser().parse_args(config_flags_as_values(sys.argv[1:] if argv is None else argv))
     todo, done, published = [], [], []
     for run_dir, run_argv in jobs(args):
         cmd = command(run_dir, run_argv, args.total_timesteps)
