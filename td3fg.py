@@ -232,6 +232,10 @@ def check_args(args, given):
         raise UserError(f"--algo {args.algo} needs demonstrations; drop --dataset none")
     if args.algo == "td3" and "dataset" in given and args.dataset != "none":
         raise UserError("--algo td3 uses no demonstrations; drop --dataset")
+    try:  # a device this torch cannot allocate on fails here, before the run folder is made
+        torch.empty(0, device=args.device)
+    except (RuntimeError, AssertionError, NotImplementedError) as e:
+        raise UserError(f"--device {args.device} cannot be used: {str(e).splitlines()[0][:200]}") from None
     if args.bf16 and (args.device != "cpu" or not torch.ops.mkldnn._is_mkldnn_bf16_supported()):
         raise UserError("--bf16 needs --device cpu on a CPU with bfloat16 support in oneDNN (AVX-512 or AMX)")
     if args.eval_every > args.total_timesteps:

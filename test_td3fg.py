@@ -497,6 +497,7 @@ def stop_at_first_checkpoint(argv):
     (["--hidden-sizes", "256", "0"], "--hidden-sizes must be at least 1, got [256, 0]"),
     (["--actor-lr", "-0.0001"], "--actor-lr must be positive, got -0.0001"),  # Adam's own ValueError otherwise
     (["--algo", "sacfd", "--pretrain-steps", "-1"], "--pretrain-steps must be 0 or more, got -1"),
+    (["--device", "nosuchdevice"], "--device nosuchdevice cannot be used: "),
 ])
 def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as exit_info:
