@@ -298,6 +298,14 @@ def make_env(env_id, reward_correction=True):
         env = gym.make(env_id)
     except gym.error.Error as e:
         raise UserError(f"unknown env id {env_id!r} ({e}); try one of {', '.join(DEFAULT_DATASETS)}") from None
+    except Exception as e:  # a registered env that fails to build in this install (a package version mismatch)
+        detail = f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__
+        raise UserError(f"{env_id} is registered but cannot be made here ({detail})") from None
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise UserError(f"{env_id} has no continuous (Box) action space")
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+        raise UserError(f"{env_id} has observation space {env.observation_space}; td3fg.py's MLPs take a flat "
+                        f"Box (a Dict one can be flattened with gym.wrappers.FlattenObservation)")
     if reward_correction and env_id in PALM_OBJECT and has_palm_reward_bug(env):
         env = D4RLRewardCorrection(env, env_id)
     return env
@@ -962,8 +970,6 @@ def train(args):
 
     env = make_env(args.env_id, args.reward_correction)
     eval_env = make_env(args.env_id, args.reward_correction)
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise UserError(f"{args.env_id} has no continuous (Box) action space")
     if isinstance(env, D4RLRewardCorrection):
         print("reward: D4RL correction on (the installed env adds +0.1*||palm - object||; subtracting 0.2x)")
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]

@@ -498,6 +498,8 @@ def stop_at_first_checkpoint(argv):
     (["--actor-lr", "-0.0001"], "--actor-lr must be positive, got -0.0001"),  # Adam's own ValueError otherwise
     (["--algo", "sacfd", "--pretrain-steps", "-1"], "--pretrain-steps must be 0 or more, got -1"),
     (["--device", "nosuchdevice"], "--device nosuchdevice cannot be used: "),
+    (["--algo", "td3", "--env-id", "CartPole-v1"], "CartPole-v1 has no continuous (Box) action space"),
+    (["--algo", "td3", "--env-id", "PointMaze_UMaze-v3"], "PointMaze_UMaze-v3 has observation space Dict("),
 ])
 def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as exit_info:
@@ -506,6 +508,16 @@ def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("td3fg.py: error: ") and message in err
     assert not (tmp_path / "runs").exists()
+
+
+def test_an_env_that_fails_to_build_is_a_one_line_error(monkeypatch):
+    def broken(env_id):  # as FetchReach-v4 with this install's mujoco: an assert inside the env's constructor
+        raise AssertionError
+
+    monkeypatch.setattr(td3fg.gym, "make", broken)
+    message = r"^FetchReach-v4 is registered but cannot be made here \(AssertionError\)$"
+    with pytest.raises(td3fg.UserError, match=message):
+        td3fg.make_env("FetchReach-v4")
 
 
 def test_missing_dataset_error_says_where_it_looked_and_how_to_get_one(capsys):
