@@ -208,7 +208,7 @@ def check_args(args, given):
             raise UserError(f"--{flag(name)} must be at least 1, got {getattr(args, name)}")
     if min(args.hidden_sizes) < 1:
         raise UserError(f"--hidden-sizes must be at least 1, got {args.hidden_sizes}")
-    if not 0.0 < args.gamma < 1.0:  # the critics bootstrap through time limits: at gamma = 1 no value is finite
+    if not 0.0 < args.gamma < 1.0:  # value_of_start runs until gamma^t < 1 %: at gamma = 1 it never ends
         raise UserError(f"--gamma must lie in (0, 1), got {args.gamma}")
     if not 0.0 < args.tau <= 1.0:
         raise UserError(f"--tau must lie in (0, 1], got {args.tau}")
