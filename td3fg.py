@@ -181,24 +181,21 @@ def check_args(args, given):
     """Values argparse cannot check alone; `given` holds the flags on the command line.
     Fills in the derived defaults (t_max, t1, t2, tau, learning rates) so that args.json records the values
     the run used."""
-    if args.total_timesteps <= 0:
-        raise UserError(f"--total-timesteps must be positive, got {args.total_timesteps}")
-    if args.num_demos <= 0:
-        raise UserError(f"--num-demos must be positive, got {args.num_demos}")
-    args.t_max = args.t_max or args.total_timesteps
-    if args.t_max <= 0:
-        raise UserError(f"--t-max must be positive, got {args.t_max}")
-    for name in ("t1", "t2"):
-        value = getattr(args, name)
-        if value is not None and not 0 < value <= args.t_max:
-            raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
-        setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
     # TD3's rates; the methods that pre-train on the demos alone take DDPG's slower ones (Lillicrap et al.):
     # at TD3's, both DDPGfD's and SACfD's pre-training diverged (Q ~1e8; README, Methods)
     slow = args.algo in ("ddpgfd", "sacfd")
     for name, td3_value, ddpg_value in (("tau", 0.005, 0.001), ("actor_lr", 3e-4, 1e-4), ("critic_lr", 3e-4, 1e-3)):
         if getattr(args, name) is None:
             setattr(args, name, ddpg_value if slow else td3_value)
+    args.t_max = args.t_max or args.total_timesteps
+    for name in ("total_timesteps", "t_max", "num_demos", "actor_lr", "critic_lr", "bc_lr"):
+        if not getattr(args, name) > 0:
+            raise UserError(f"--{flag(name)} must be positive, got {getattr(args, name)}")
+    for name in ("t1", "t2"):
+        value = getattr(args, name)
+        if value is not None and not 0 < value <= args.t_max:
+            raise UserError(f"--{name} must lie in (0, Tmax={args.t_max}], got {value}")
+        setattr(args, name, value or args.t_max // 2)  # T1 = T2 = 0.5 * Tmax, Section IV-B
     for name in ("bc_floor", "explore_floor"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise UserError(f"--{flag(name)} must lie in [0, 1], got {getattr(args, name)}")
@@ -215,9 +212,6 @@ def check_args(args, given):
     for name in ("demo_replay", "bc_steps", "pretrain_steps", "learning_starts", "l2"):
         if getattr(args, name) < 0:
             raise UserError(f"--{flag(name)} must be 0 or more, got {getattr(args, name)}")
-    for name in ("actor_lr", "critic_lr", "bc_lr"):
-        if not getattr(args, name) > 0:
-            raise UserError(f"--{flag(name)} must be positive, got {getattr(args, name)}")
     # a flag of one method given to another is a mistake worth saying
     misplaced = [k for k in given if (k in TD3FG_ONLY and args.algo != "td3fg")
                  or (k in DDPGFD_ONLY and args.algo != "ddpgfd")
