@@ -25,6 +25,9 @@ DOOR = "AdroitHandDoor-v1"
 # A run small enough for a test: tiny networks, a few hundred steps, 1-episode evaluations.
 TINY = ["--hidden-sizes", "32", "32", "--bc-steps", "50", "--batch-size", "32", "--buffer-size", "5000",
         "--learning-starts", "200", "--eval-episodes", "1", "--log-every", "100", "--torch-threads", "1"]
+# --bf16 needs oneDNN's bfloat16 matmuls (AVX-512 or AMX); on other CPUs td3fg.py refuses it, tested below
+HAS_BF16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+needs_bf16 = pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bfloat16 matmuls in oneDNN (AVX-512 or AMX)")
 
 
 def run(tmp_path, *flags, name="run"):
@@ -408,7 +411,8 @@ def test_buffer_keeps_the_generators_action_for_every_state_demos_included(tmp_p
 
 
 def test_bf16_and_denormal_settings_are_restored_after_a_run(tmp_path):
-    run(tmp_path, "--env-id", "Pendulum-v1", "--algo", "td3", "--total-timesteps", "50", "--bf16", "--no-save-model",
+    bf16 = ["--bf16"] if HAS_BF16 else []  # the denormal setting is made and restored in every run
+    run(tmp_path, "--env-id", "Pendulum-v1", "--algo", "td3", "--total-timesteps", "50", *bf16, "--no-save-model",
         "--hidden-sizes", "8", "8")
     assert torch.backends.mkldnn.matmul.fp32_precision == "none"
     tiny = torch.tensor([1e-40])
@@ -507,6 +511,17 @@ def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("td3fg.py: error: ") and message in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bf16_on_a_cpu_without_bfloat16_matmuls_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    if HAS_BF16:  # pretend to be such a CPU (an AVX2-only one, say)
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    with pytest.raises(SystemExit) as exit_info:
+        td3fg.main(["--runs-dir", str(tmp_path / "runs"), "--bf16"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip() == ("td3fg.py: error: --bf16 needs --device cpu on a CPU with bfloat16 "
+                                               "support in oneDNN (AVX-512 or AMX)")
     assert not (tmp_path / "runs").exists()
 
 
@@ -865,7 +880,8 @@ def test_bc_is_the_generator_evaluated(tmp_path):
 SAC_RATES = ["--tau", "0.005", "--actor-lr", "3e-4", "--critic-lr", "1e-3"]  # CleanRL's, not SACfD's DDPG ones
 
 
-@pytest.mark.parametrize("algo, steps, extra", [("td3", "8000", []), ("td3", "8000", ["--bf16"]),
+@pytest.mark.parametrize("algo, steps, extra", [("td3", "8000", []),
+                                               pytest.param("td3", "8000", ["--bf16"], marks=needs_bf16),
                                                ("sacfd", "5000", ["--dataset", "none", *SAC_RATES])],
                          ids=["td3", "td3-bf16", "sac"])
 def test_td3_and_sac_learn_pendulum(tmp_path, algo, steps, extra):

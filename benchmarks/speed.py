@@ -6,10 +6,11 @@
 (a) `reference`: TD3 written the plain CleanRL way, here in this file: two separate critic nn.Modules, an
     actor, two optimizers, a numpy replay buffer turned into tensors for every batch, `.item()` of the losses
     after every update. (b) `td3fg.py`: the script's own loop (`td3fg.main`), TD3fG losses, with its
-    defaults, and (c) `td3fg.py --bf16` (matmuls with bfloat16 inputs). All with the same network sizes,
-    batch, env, torch threads and number of steps, one critic update per env step from the first step, in
-    alternating repeats. Prints env steps/s (= critic updates/s) of each, the ratios b/a and c/a with their
-    spread over the repeats, and an estimate of hours per 1M steps on each of the five envs.
+    defaults, and (c) `td3fg.py --bf16` (matmuls with bfloat16 inputs; left out on a CPU without them). All
+    with the same network sizes, batch, env, torch threads and number of steps, one critic update per env
+    step from the first step, in alternating repeats. Prints env steps/s (= critic updates/s) of each, the
+    ratios b/a and c/a with their spread over the repeats, and an estimate of hours per 1M steps on each of
+    the five envs.
 
     python benchmarks/speed.py --side-by-side  # two runs at a time, one torch thread each; about 3 minutes
 
@@ -40,6 +41,9 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import td3fg  # noqa: E402
+
+HAS_BF16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()  # --bf16 needs AVX-512 or AMX; left out where absent
+NO_BF16 = "this CPU has no bfloat16 matmuls in oneDNN (AVX-512 or AMX): --bf16 left out"
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -146,9 +150,11 @@ def run_one(sizes, loop, seed):
 
 
 def loops(env_id, steps, hidden, batch_size, seed=0):
-    return {"reference": lambda: reference_loop(env_id, steps, hidden, batch_size, seed),
-            "td3fg.py": lambda: td3fg_loop(env_id, steps, hidden, batch_size, seed),
-            "td3fg.py --bf16": lambda: td3fg_loop(env_id, steps, hidden, batch_size, seed, extra=["--bf16"])}
+    timed = {"reference": lambda: reference_loop(env_id, steps, hidden, batch_size, seed),
+             "td3fg.py": lambda: td3fg_loop(env_id, steps, hidden, batch_size, seed)}
+    if HAS_BF16:
+        timed["td3fg.py --bf16"] = lambda: td3fg_loop(env_id, steps, hidden, batch_size, seed, extra=["--bf16"])
+    return timed
 
 
 def env_rate(env_id, steps=2000):
@@ -188,7 +194,9 @@ def probes():
         print(f"| copy {mb} MB, 1 thread | {us:.0f} | {2 * mb / 1024 / (us * 1e-6):.0f} GB/s |")
     x, w = torch.randn(2, 256, 256), torch.randn(2, 256, 256)
     before = torch.backends.mkldnn.matmul.fp32_precision
-    for precision in ("ieee", "bf16"):
+    if not HAS_BF16:
+        print(f"({NO_BF16})")
+    for precision in ("ieee", "bf16") if HAS_BF16 else ("ieee",):
         for threads in (1, 2):
             torch.set_num_threads(threads)
             torch.backends.mkldnn.matmul.fp32_precision = precision
@@ -226,7 +234,7 @@ def main():
     how = ("2 processes at once, 1 torch thread each" if args.side_by_side
            else f"{torch.get_num_threads()} torch threads")
     print(f"{args.env_id}, {args.hidden}x{args.hidden}, batch {args.batch_size}, {args.steps} steps x "
-          f"{args.repeats} repeats, {how}, torch {torch.__version__}")
+          f"{args.repeats} repeats, {how}, torch {torch.__version__}" + ("" if HAS_BF16 else f"; {NO_BF16}"))
     timed = loops(*sizes)
     rates = {name: [] for name in timed}
     for _ in range(args.repeats):  # alternate, so that a slow moment of the machine hits all loops alike
@@ -244,7 +252,7 @@ def main():
     per_run = 2 if args.side_by_side else 1
     hammer_env = env_rate(args.env_id)
     what = " of each of two runs at once" if args.side_by_side else ""
-    print(f"\n| env | env alone steps/s | est. hours per 1M steps{what}: reference / td3fg.py / --bf16 |"
+    print(f"\n| env | env alone steps/s | est. hours per 1M steps{what}: {' / '.join(rates)} |"
           "\n|---|---|---|")
     for env_id in td3fg.DEFAULT_DATASETS:
         sim = hammer_env if env_id == args.env_id else env_rate(env_id)
