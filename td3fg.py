@@ -230,7 +230,7 @@ def check_args(args, given):
         torch.empty(0, device=args.device)
     except (RuntimeError, AssertionError, NotImplementedError) as e:
         raise UserError(f"--device {args.device} cannot be used: {str(e).splitlines()[0][:200]}") from None
-    if args.bf16 and (args.device != "cpu" or not torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+    if args.bf16 and (args.device != "cpu" or not has_bf16_matmuls()):
         raise UserError("--bf16 needs --device cpu on a CPU with bfloat16 support in oneDNN (AVX-512 or AMX)")
     if args.eval_every > args.total_timesteps:
         print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
@@ -930,6 +930,11 @@ def args_differ(a, b):
 # ---------------------------------------------------------------------------------------------------------
 # Training: one loop for every method; the differences are the marked branches
 # ---------------------------------------------------------------------------------------------------------
+def has_bf16_matmuls():
+    """Whether this CPU's oneDNN multiplies in bfloat16 (AVX-512 or AMX), which --bf16 needs."""
+    return torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 @contextlib.contextmanager
 def bf16_matmuls(enabled):
     """--bf16, around each update: every fp32 matmul, forward and backward, rounds its inputs to bfloat16 and

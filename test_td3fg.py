@@ -26,7 +26,7 @@ DOOR = "AdroitHandDoor-v1"
 TINY = ["--hidden-sizes", "32", "32", "--bc-steps", "50", "--batch-size", "32", "--buffer-size", "5000",
         "--learning-starts", "200", "--eval-episodes", "1", "--log-every", "100", "--torch-threads", "1"]
 # --bf16 needs oneDNN's bfloat16 matmuls (AVX-512 or AMX); on other CPUs td3fg.py refuses it, tested below
-HAS_BF16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+HAS_BF16 = td3fg.has_bf16_matmuls()
 needs_bf16 = pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bfloat16 matmuls in oneDNN (AVX-512 or AMX)")
 
 
@@ -516,7 +516,7 @@ def test_bad_input_gives_one_line_error(tmp_path, capsys, flags, message):
 
 def test_bf16_on_a_cpu_without_bfloat16_matmuls_is_a_one_line_error(tmp_path, capsys, monkeypatch):
     if HAS_BF16:  # pretend to be such a CPU (an AVX2-only one, say)
-        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+        monkeypatch.setattr(td3fg, "has_bf16_matmuls", lambda: False)
     with pytest.raises(SystemExit) as exit_info:
         td3fg.main(["--runs-dir", str(tmp_path / "runs"), "--bf16"])
     assert exit_info.value.code == 2

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import td3fg  # noqa: E402
 
-HAS_BF16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()  # --bf16 needs AVX-512 or AMX; left out where absent
+HAS_BF16 = td3fg.has_bf16_matmuls()  # --bf16 needs AVX-512 or AMX; left out where absent
 NO_BF16 = "this CPU has no bfloat16 matmuls in oneDNN (AVX-512 or AMX): --bf16 left out"
 
 
