@@ -64,12 +64,13 @@ def load_groups(roots):
     return groups
 
 
-def bootstrap_ci(values, statistic=np.mean, n=2000, seed=0):
-    """statistic(values) and its 95% percentile-bootstrap interval over the seeds."""
+def bootstrap_ci(values, n=2000, seed=0):
+    """The mean of values (one per seed) and its 95% percentile-bootstrap interval: n resamples of the seeds
+    with replacement, drawn at once (the same draws as n calls of rng.choice(values, len(values)))."""
     values = np.asarray(values, dtype=float)
     rng = np.random.default_rng(seed)
-    stats = [statistic(rng.choice(values, len(values))) for _ in range(n)]
-    return float(statistic(values)), float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+    means = values[rng.integers(0, len(values), (n, len(values)))].mean(axis=1)
+    return float(values.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def iqm(values):
