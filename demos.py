@@ -6,8 +6,8 @@
     python demos.py subsample local/hammer/weak-v0 --episodes 50 --seed 1 --out local/hammer/weak50-v0
     python demos.py collect --checkpoint runs/<run>/checkpoint.pt --episodes 100 --noise 0.3 --out local/x/y-v0
 
-The data root is MINARI_DATASETS_PATH when set, else the project's data/ (the same as td3fg.py's). Everything
-written here is a regular Minari dataset that `td3fg.py --dataset ID` loads.
+The data root is MINARI_DATASETS_PATH when set (and not empty), else the project's data/ (the same as
+td3fg.py's). Everything written here is a regular Minari dataset that `td3fg.py --dataset ID` loads.
 """
 
 import argparse

@@ -338,7 +338,8 @@ def find_wrapper(env, kind):
 # Demonstrations (Minari)
 # ---------------------------------------------------------------------------------------------------------
 def data_root():
-    return Path(os.environ.get("MINARI_DATASETS_PATH", DATA_ROOT))
+    """MINARI_DATASETS_PATH when set and not empty (an empty one would be the working directory), else data/."""
+    return Path(os.environ.get("MINARI_DATASETS_PATH") or DATA_ROOT)
 
 
 def local_datasets():

@@ -616,6 +616,11 @@ def test_demos_list_shows_each_dataset(data_root, capsys):
     assert lines[0].split()[:3] == ["local/door/weak-v0", "AdroitHandDoor-v1", "100"] and "20,000" in lines[0]
 
 
+def test_an_empty_minari_datasets_path_is_the_shipped_data(monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", "")  # `MINARI_DATASETS_PATH= python td3fg.py`: as if unset
+    assert td3fg.data_root() == td3fg.DATA_ROOT and "local/hammer/weak-v0" in td3fg.local_datasets()
+
+
 def test_a_data_root_minari_cannot_list_gives_one_line_errors(tmp_path, monkeypatch, capsys):
     """A root that holds another root (data/data/local/...) makes minari.list_local_datasets raise."""
     shutil.copytree(td3fg.DATA_ROOT / "local" / "door", tmp_path / "data" / "local" / "door")
