@@ -1087,6 +1087,16 @@ def test_sweep_on_ray_if_installed(tmp_path):
         ray.shutdown()
 
 
+def test_bootstrap_ci_is_the_percentile_interval_of_resampled_seed_means():
+    import benchmarks.plot
+
+    values = [1.0, 5.0, 3.0, 8.0]
+    rng = np.random.default_rng(0)  # the definition, one resample at a time
+    means = [rng.choice(values, len(values)).mean() for _ in range(2000)]
+    assert benchmarks.plot.bootstrap_ci(values) == (4.25, np.percentile(means, 2.5), np.percentile(means, 97.5))
+    assert benchmarks.plot.bootstrap_ci([7.0]) == (7.0, 7.0, 7.0)
+
+
 def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
     import benchmarks.plot
 
