@@ -1169,3 +1169,14 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
             else:  # each row exactly as printed and in printed order (`in` on an iterator consumes it)
                 printed_lines = iter(printed.splitlines())
                 assert table and all(row in printed_lines for row in table.splitlines()), marker
+
+
+def test_readme_flags_table_lists_every_flag_of_the_parser():
+    readme = (td3fg.PROJECT_DIR / "README.md").read_text()
+    table = readme.split("\n## Flags\n")[1].split("\n## ")[0]
+    # a row's first cell: `--flag` or `--flag` / `--no-flag`
+    listed = {name for row in table.splitlines() if row.startswith("| `--")
+              for name in re.findall(r"`(--[a-z0-9-]+)`", row.split(" | ")[0])}
+    parser_flags = {option for action in td3fg.make_parser()._actions for option in action.option_strings
+                    if option.startswith("--") and option != "--help"}
+    assert listed == parser_flags, (sorted(parser_flags - listed), sorted(listed - parser_flags))
