@@ -1171,12 +1171,22 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                 assert table and all(row in printed_lines for row in table.splitlines()), marker
 
 
-def test_readme_flags_table_lists_every_flag_of_the_parser():
+def test_readme_flags_table_lists_every_flag_of_the_parser_with_its_default():
     readme = (td3fg.PROJECT_DIR / "README.md").read_text()
     table = readme.split("\n## Flags\n")[1].split("\n## ")[0]
-    # a row's first cell: `--flag` or `--flag` / `--no-flag`
-    listed = {name for row in table.splitlines() if row.startswith("| `--")
-              for name in re.findall(r"`(--[a-z0-9-]+)`", row.split(" | ")[0])}
-    parser_flags = {option for action in td3fg.make_parser()._actions for option in action.option_strings
-                    if option.startswith("--") and option != "--help"}
-    assert listed == parser_flags, (sorted(parser_flags - listed), sorted(listed - parser_flags))
+    default_of = {}  # a row: | `--flag` (or `--flag` / `--no-flag`) | default | what it does |
+    for row in table.splitlines():
+        if row.startswith("| `--"):
+            names, default = row.split(" | ")[:2]
+            default_of.update((name, default) for name in re.findall(r"`(--[a-z0-9-]+)`", names))
+    actions = {option: action for action in td3fg.make_parser()._actions for option in action.option_strings
+               if option.startswith("--") and option != "--help"}
+    assert default_of.keys() == actions.keys(), (sorted(actions.keys() - default_of.keys()),
+                                                 sorted(default_of.keys() - actions.keys()))
+    for option, action in actions.items():
+        value = action.default
+        if value is None:
+            continue  # derived from other flags (--t-max, --t1, --tau, ...): the table says from what
+        expected = ({True: "on", False: "off"}[value] if isinstance(value, bool)
+                    else " ".join(map(str, value)) if isinstance(value, list) else str(value))
+        assert default_of[option] == expected, option
