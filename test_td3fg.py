@@ -1190,3 +1190,13 @@ def test_readme_flags_table_lists_every_flag_of_the_parser_with_its_default():
         expected = ({True: "on", False: "off"}[value] if isinstance(value, bool)
                     else " ".join(map(str, value)) if isinstance(value, list) else str(value))
         assert default_of[option] == expected, option
+
+
+@pytest.mark.parametrize("doc", ["README.md", "results/README.md"])
+def test_links_to_headings_in_the_docs_resolve(doc):
+    text = re.sub(r"```.*?```", "", (td3fg.PROJECT_DIR / doc).read_text(), flags=re.S)  # no code blocks
+    # GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens
+    anchors = {re.sub(r"[^\w\- ]", "", line.lstrip("#").strip().lower()).replace(" ", "-")
+               for line in text.splitlines() if line.startswith("#")}
+    links = re.findall(r"\]\(#([^)]+)\)", text)
+    assert set(links) <= anchors, sorted(set(links) - anchors)
