@@ -1192,11 +1192,19 @@ def test_readme_flags_table_lists_every_flag_of_the_parser_with_its_default():
         assert default_of[option] == expected, option
 
 
+def heading_anchors(path):
+    """GitHub's anchors of a markdown file's headings: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)  # a "#" in a code block is no heading
+    return {re.sub(r"[^\w\- ]", "", line.lstrip("#").strip().lower()).replace(" ", "-")
+            for line in text.splitlines() if line.startswith("#")}
+
+
 @pytest.mark.parametrize("doc", ["README.md", "results/README.md"])
-def test_links_to_headings_in_the_docs_resolve(doc):
-    text = re.sub(r"```.*?```", "", (td3fg.PROJECT_DIR / doc).read_text(), flags=re.S)  # no code blocks
-    # GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens
-    anchors = {re.sub(r"[^\w\- ]", "", line.lstrip("#").strip().lower()).replace(" ", "-")
-               for line in text.splitlines() if line.startswith("#")}
-    links = re.findall(r"\]\(#([^)]+)\)", text)
-    assert set(links) <= anchors, sorted(set(links) - anchors)
+def test_the_docs_links_to_files_and_headings_resolve(doc):
+    path = td3fg.PROJECT_DIR / doc
+    for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]+))?\)", path.read_text()):
+        if target.startswith(("http://", "https://")):
+            continue
+        assert (path.parent / target).exists(), target
+        if anchor:
+            assert anchor in heading_anchors(path.parent / target if target else path), (target, anchor)
