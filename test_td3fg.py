@@ -4,6 +4,7 @@ Run: pytest -q test_td3fg.py
 """
 
 import csv
+import functools
 import json
 import math
 import os
@@ -1192,6 +1193,7 @@ def test_readme_flags_table_lists_every_flag_of_the_parser_with_its_default():
         assert default_of[option] == expected, option
 
 
+@functools.cache  # read each linked file once, not once per link to it
 def heading_anchors(path):
     """GitHub's anchors of a markdown file's headings: lower case, punctuation dropped, spaces to hyphens."""
     text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)  # a "#" in a code block is no heading
