@@ -69,7 +69,7 @@ ALGOS = ("td3fg", "td3", "bc", "bc-finetune", "ddpgfd", "sacfd")
 TD3FG_ONLY = ("t1", "t2", "generator_bias", "explore_floor", "q_norm", "bc_floor", "q_filter", "demo_replay",
               "bc_loss", "generator_noise", "ou_noise", "schedule")
 DDPGFD_ONLY = ("n_step", "lambda_n", "l2", "lambda_actor", "per_alpha", "per_beta", "per_eps", "per_eps_demo")
-TD3_FAMILY_ONLY = ("policy_noise", "noise_clip", "policy_delay")  # TD3's target smoothing and delay
+TD3_FAMILY_ONLY = ("policy_noise", "noise_clip", "policy_delay", "q_max")  # TD3's target, its delay
 GENERATOR_ONLY = ("bc_steps", "bc_lr", "bc_batch_size")  # td3fg, bc and bc-finetune train a generator
 WITH_GAUSSIAN_OR_OU = ("td3", "bc-finetune", "ddpgfd")  # methods that explore with --exploration-noise
 # Flags that may differ when a run is resumed: the budget and logging, nothing that changes the method.
@@ -122,6 +122,9 @@ def make_parser():
     add("--policy-noise", type=float, default=0.2, help="std of TD3's target policy smoothing noise")
     add("--noise-clip", type=float, default=0.5, help="clip of TD3's target policy smoothing noise")
     add("--policy-delay", type=int, default=2, help="TD3's critic updates per actor and target update")
+    add("--q-max", type=float, default=None,
+        help="clip TD3's targets y at this value, e.g. the largest discounted return the task can pay (Door "
+             "2000, Hammer 10200; README, Choices); not in the paper (default: no clip)")
     add("--actor-lr", type=float, default=None,
         help="Adam learning rate of the actor (default 3e-4; ddpgfd, sacfd: 1e-4)")
     add("--critic-lr", type=float, default=None,
@@ -712,9 +715,11 @@ def exploration_action(pi_action, ou_noise, generator_action, w, low, high, gene
 # ---------------------------------------------------------------------------------------------------------
 # TD3 critic update, Eq. (3), with TD3's clipped double-Q target and target policy smoothing
 # ---------------------------------------------------------------------------------------------------------
-def td_target(reward, next_q, terminated, gamma):
-    """y = r + gamma * (1 - terminated) * min_i Q'_i(s', a'): no bootstrap past a true terminal state."""
-    return reward + gamma * (1.0 - terminated) * next_q.min(dim=0).values
+def td_target(reward, next_q, terminated, gamma, q_max=None):
+    """y = r + gamma * (1 - terminated) * min_i Q'_i(s', a'): no bootstrap past a true terminal state.
+    With q_max, y is clipped at it: a bound that no policy's value exceeds leaves every true Q unchanged."""
+    y = reward + gamma * (1.0 - terminated) * next_q.min(dim=0).values
+    return y if q_max is None else y.clamp(max=q_max)
 
 
 def critic_loss(batch, actor_target, critic, critic_target, args):
@@ -724,7 +729,7 @@ def critic_loss(batch, actor_target, critic, critic_target, args):
         scale, bias = actor_target.action_scale, actor_target.action_bias
         next_action = torch.clamp(a + noise * scale, bias - scale, bias + scale)
         y = td_target(batch["rewards"], critic_target(batch["next_obs"], next_action), batch["terminations"],
-                      args.gamma)
+                      args.gamma, args.q_max)
     q = critic(batch["obs"], batch["actions"])
     return (q - y).pow(2).mean(dim=1).sum()  # the sum of Q1's and Q2's MSE, one backward pass
 

@@ -257,6 +257,13 @@ def test_td_target_bootstraps_through_truncation_not_termination():
     np.testing.assert_allclose(y.numpy(), [1.0 + 0.9 * 3.0, 1.0])
 
 
+def test_td_target_is_clipped_at_q_max_only_from_above():
+    reward = torch.tensor([1.0, 1.0, -50.0])
+    next_q = torch.tensor([[5.0, 500.0, -100.0], [5.0, 400.0, -90.0]])
+    y = td3fg.td_target(reward, next_q, torch.zeros(3), gamma=0.9, q_max=100.0)
+    np.testing.assert_allclose(y.numpy(), [1.0 + 0.9 * 5.0, 100.0, -50.0 - 0.9 * 100.0])
+
+
 def separate_critic(obs, act, layers):
     """One plain MLP critic, Q(s, a), from (weight, bias) pairs."""
     x = torch.cat([obs, act], -1)
@@ -483,6 +490,7 @@ def stop_at_first_checkpoint(argv):
     (["--algo", "td3", "--bc-floor", "0.25"], "--algo td3 does not use --bc-floor"),  # given at its default
     (["--algo", "sacfd", "--n-step", "5"], "--algo sacfd does not use --n-step"),
     (["--algo", "ddpgfd", "--policy-delay", "3"], "--algo ddpgfd does not use --policy-delay"),
+    (["--algo", "sacfd", "--q-max", "2000"], "--algo sacfd does not use --q-max"),
     (["--algo", "td3fg", "--exploration-noise", "ou"], "--algo td3fg does not use --exploration-noise"),
     (["--algo", "sacfd", "--bc-steps", "10"], "--algo sacfd does not use --bc-steps"),
     (["--algo", "td3", "--num-demos", "10"], "--algo td3 does not use --num-demos"),
