@@ -264,6 +264,21 @@ def test_td_target_is_clipped_at_q_max_only_from_above():
     np.testing.assert_allclose(y.numpy(), [1.0 + 0.9 * 5.0, 100.0, -50.0 - 0.9 * 100.0])
 
 
+def test_critic_loss_regresses_on_the_clipped_target_with_q_max():
+    torch.manual_seed(0)
+    actor = td3fg.Actor(4, 2, [16], -np.ones(2), np.ones(2))
+    critic, critic_target = td3fg.TwinCritic(4, 2, [16]), td3fg.TwinCritic(4, 2, [16])
+    batch = {"obs": torch.randn(8, 4), "actions": torch.rand(8, 2) * 2 - 1, "next_obs": torch.randn(8, 4),
+             "rewards": torch.full((8,), 100.0), "terminations": torch.zeros(8)}
+    args = td3fg.make_parser().parse_args(["--q-max", "-5"])  # below every target: y = -5 everywhere
+    loss = td3fg.critic_loss(batch, actor, critic, critic_target, args)
+    with torch.no_grad():
+        expected = (critic(batch["obs"], batch["actions"]) + 5.0).pow(2).mean(dim=1).sum()
+    torch.testing.assert_close(loss.detach(), expected)
+    args.q_max = None
+    assert td3fg.critic_loss(batch, actor, critic, critic_target, args).item() > 100.0 * loss.item()
+
+
 def separate_critic(obs, act, layers):
     """One plain MLP critic, Q(s, a), from (weight, bias) pairs."""
     x = torch.cat([obs, act], -1)
