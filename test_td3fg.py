@@ -1178,12 +1178,14 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
 
     results = td3fg.PROJECT_DIR / "results"
     readme = (results / "README.md").read_text()
-    # (roots, markers, whole): whole tables appear as printed; the more-seeds table quotes some of the rows
+    # (roots, markers, whole): whole tables appear as printed; the more-seeds tables quote some of the rows
     for roots, markers, whole in ((["runs"], ("<!-- main table -->", "<!-- losses table -->"), True),
                                   (["q-bias/runs"], ("<!-- critic table -->",), True),
                                   (["1m"], ("<!-- 1m table -->", "<!-- 1m losses table -->",
                                             "<!-- 1m critic table -->"), True),
-                                  (["runs", "more-seeds"], ("<!-- more-seeds table -->",), False)):
+                                  (["runs", "more-seeds"], ("<!-- more-seeds table -->",), False),
+                                  (["runs", "more-seeds", "more-seeds-amd"], ("<!-- more-seeds-amd table -->",),
+                                   False)):
         benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
         printed = capsys.readouterr().out
         for marker in markers:
