@@ -1185,7 +1185,9 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                             "<!-- 1m critic table -->"), True),
                                   (["runs", "more-seeds"], ("<!-- more-seeds table -->",), False),
                                   (["runs", "more-seeds", "more-seeds-amd"], ("<!-- more-seeds-amd table -->",),
-                                   False)):
+                                   False),
+                                  (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd"],
+                                   ("<!-- bconly table -->",), False)):
         benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
         printed = capsys.readouterr().out
         for marker in markers:
