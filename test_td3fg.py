@@ -1187,7 +1187,8 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                   (["runs", "more-seeds", "more-seeds-amd"], ("<!-- more-seeds-amd table -->",),
                                    False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd"],
-                                   ("<!-- bconly table -->",), False)):
+                                   ("<!-- bconly table -->",), False),
+                                  (["runs", "more-seeds-walker2d-amd"], ("<!-- walker2d table -->",), False)):
         benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
         printed = capsys.readouterr().out
         for marker in markers:
