@@ -1154,6 +1154,27 @@ def test_plot_writes_curves_and_a_table_with_bootstrap_cis(tmp_path, capsys):
     assert not (tmp_path / "out" / "hammer-critic.png").exists()  # no q1_start in these runs: no critic check
 
 
+def test_tally_table_compares_each_seed_with_the_same_seed_of_the_default():
+    import benchmarks.plot
+
+    def runs(finals, order):  # one eval per seed; the dict in ORDER, as run folders load from several roots
+        return {seed: {"step": np.array([1000.0]), "return_mean": np.array([finals[seed]]),
+                       "success": np.array([0.0]), "normalized": np.array([np.nan])} for seed in order}
+
+    default = [10.0, 20.0, 30.0, 40.0, 50.0, 60.0]
+    groups = {("hammer", "qnorm-bcfloor0.25"): runs(default, range(6)),
+              ("hammer", "other"): runs([11.0, 0.0, 0.0, 41.0, 0.0, 61.0], [3, 4, 5, 0, 1, 2]),
+              ("hammer", "far"): runs([x + 1000 for x in default], range(6)),
+              ("hammer", "three"): runs(default, range(3))}  # three seeds: no tallies
+    rows = [row.strip("| ").split(" | ") for row in benchmarks.plot.tally_table(groups).splitlines()[2:]]
+    assert [row[:3] for row in rows] == [["hammer", n, config] for n in ("5", "6")
+                                         for config in ("far", "other", "qnorm-bcfloor0.25")]
+    assert [row[5] for row in rows] == ["5 / 0", "2 / 3", "–", "6 / 0", "3 / 3", "–"]  # seeds 0, 3 (and 5) ahead
+    gap = benchmarks.plot.bootstrap_ci([x + 1000 for x in default])[1] - benchmarks.plot.bootstrap_ci(default)[2]
+    assert rows[3][6] == f"apart by {gap:.0f}" and rows[4][6].startswith("overlapping by ")  # final CIs
+    assert benchmarks.plot.tally_table({("hammer", "three"): runs(default, range(3))}) == ""  # nothing printed
+
+
 def test_plot_sets_the_critics_estimate_beside_the_true_value(tmp_path, capsys):
     import benchmarks.plot
 
@@ -1188,7 +1209,8 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                    False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd"],
                                    ("<!-- bconly table -->",), False),
-                                  (["runs", "more-seeds-walker2d-amd"], ("<!-- walker2d table -->",), False)):
+                                  (["runs", "more-seeds-walker2d-amd"],
+                                   ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False)):
         benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
         printed = capsys.readouterr().out
         for marker in markers:

@@ -7,7 +7,9 @@ Run folders are named <env>__<config>__s<seed> (as benchmarks/sweep.py names the
 the mean over seeds with a 95% bootstrap band. Prints a markdown table per group: the final eval, the mean of
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
 interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
-generator's own score. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
+generator's own score. For the groups with more than three seeds, running tallies over their first 5, 7, ...
+seeds: the final and last-3 means, the seeds a config ends ahead of and behind the default on, and whether the
+intervals are apart. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
 last eval, and the BC term eps(t) x BC distance before Tmax, read from its stdout.log and args.json. For
 runs whose eval.csv has the critic check (q1_start, value_start), also <out>/<env>-critic.png and a table of
 the critic's estimate at the eval start states against the policy's true discounted value there.
@@ -115,6 +117,50 @@ def table(groups):
                      f"{fmt(s['best'])} | {iqm(s['final']):.0f} | {np.mean(s['success']):.0%} | "
                      f"{np.mean(s['success_last3']):.0%} | {norm} | {gen} |")
     return "\n".join(lines)
+
+
+DEFAULT_CONFIG = "qnorm-bcfloor0.25"  # the sweeps' name for td3fg.py's defaults (results/README.md, What was run)
+
+
+def interval_gap(a, b):
+    """How far apart two (mean, low, high) intervals are: the gap between them, or minus their overlap."""
+    (mean_a, low_a, high_a), (mean_b, low_b, high_b) = a, b
+    gap = low_a - high_b if mean_a > mean_b else low_b - high_a
+    return f"apart by {gap:.0f}" if gap > 0 else f"overlapping by {-gap:.0f}"
+
+
+def first_seeds(runs, n):
+    """The runs of the n lowest seeds, kept in runs' own order: the bootstrap's draws follow that order, so
+    over all the seeds the interval is the main table's."""
+    lowest = set(sorted(runs)[:n])
+    return {seed: r for seed, r in runs.items() if seed in lowest}
+
+
+def tally_table(groups):
+    """Running tallies of the groups with more than three seeds, as seeds were added: over their first n seeds
+    (n = 5, 7, ...; the last row all of them), the final and last-3 means with 95% CIs, and against the default
+    config on the same seeds, the seeds a config ends ahead of and behind it and how far apart the intervals
+    are."""
+    lines = ["| env | seeds | config | final | mean of last 3 | ends ahead / behind the default | "
+             "final CI against the default's | last-3 CI against the default's |", "|---|---|---|---|---|---|---|---|"]
+    for env in sorted({env for env, _ in groups}):
+        many = {config: runs for (e, config), runs in sorted(groups.items()) if e == env and len(runs) > 3}
+        for n in sorted({*range(5, max(map(len, many.values()), default=0) + 1, 2), *map(len, many.values())}):
+            first = {config: first_seeds(runs, n) for config, runs in many.items() if len(runs) >= n}
+            base = first.get(DEFAULT_CONFIG)
+            for config, runs in first.items():
+                s = summary(runs)
+                cells = ["–", "–", "–"]
+                if base is not None and config != DEFAULT_CONFIG and runs.keys() == base.keys():
+                    b = summary(base)
+                    final, base_final = dict(zip(runs, s["final"])), dict(zip(base, b["final"]))
+                    ahead = sum(final[seed] > base_final[seed] for seed in runs)
+                    cells = [f"{ahead} / {n - ahead}",
+                             interval_gap(bootstrap_ci(s["final"]), bootstrap_ci(b["final"])),
+                             interval_gap(bootstrap_ci(s["last3"]), bootstrap_ci(b["last3"]))]
+                lines.append(f"| {env} | {n} | {config} | {fmt(s['final'])} | {fmt(s['last3'])} | "
+                             f"{' | '.join(cells)} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
 
 
 EVAL_LINE = re.compile(r"step\s+(\d+) .*return\s+(-?[\d.]+) .*success\s+(\d+)%.*\| (qf_loss.*)$")
@@ -269,6 +315,9 @@ def main(argv=None):
         print(f"wrote {path}")
     print(table(groups))
     print()
+    if tallies := tally_table(groups):
+        print(tallies)
+        print()
     print(losses_table(args.roots))
     if critic_checked(groups):
         print()
