@@ -1175,6 +1175,20 @@ def test_tally_table_compares_each_seed_with_the_same_seed_of_the_default():
     assert benchmarks.plot.tally_table({("hammer", "three"): runs(default, range(3))}) == ""  # nothing printed
 
 
+def test_plot_only_keeps_the_runs_whose_env_and_config_match(tmp_path, capsys):
+    import benchmarks.plot
+
+    for name in ("hammer__td3fg__s0", "hammer__td3__s0", "door__td3fg__s0"):
+        (tmp_path / name).mkdir()
+        td3fg.write_eval_csv(tmp_path / name / "eval.csv", [td3fg.eval_row(1000, 1.0, 0.0, 0.0, None)])
+    benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out"), "--only", "*__td3fg"])
+    rows = [line.split(" | ")[:2] for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert ["| door", "td3fg"] in rows and ["| hammer", "td3fg"] in rows and ["| hammer", "td3"] not in rows
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["door.png", "hammer.png"]
+    with pytest.raises(SystemExit, match="matching ant__"):
+        benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out"), "--only", "ant__*"])
+
+
 def test_plot_sets_the_critics_estimate_beside_the_true_value(tmp_path, capsys):
     import benchmarks.plot
 

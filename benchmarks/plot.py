@@ -1,6 +1,7 @@
 """Learning curves and a results table from td3fg.py run folders.
 
     python benchmarks/plot.py results/runs --out results
+    python benchmarks/plot.py results/runs results/more-seeds-walker2d-amd --only 'walker2d__*' --out /tmp/plots
 
 Run folders are named <env>__<config>__s<seed> (as benchmarks/sweep.py names them); the seeds of one
 <env>__<config> form a group. For each env, writes <out>/<env>.png: eval return and success rate vs env steps,
@@ -21,6 +22,7 @@ import json
 import re
 import sys
 from collections import defaultdict
+from fnmatch import fnmatch
 from pathlib import Path
 
 import numpy as np
@@ -56,12 +58,18 @@ def generator_return(run_dir):
     return float(match[1]) if match else None
 
 
-def load_groups(roots):
+def selected(run_dir, only):
+    """Whether a run folder's <env>__<config> matches one of the shell patterns in only (all when None)."""
+    match = RUN_NAME.match(run_dir.name)
+    return bool(match) and (only is None or any(fnmatch(f"{match['env']}__{match['config']}", o) for o in only))
+
+
+def load_groups(roots, only=None):
     groups = defaultdict(dict)
     for root in roots:
         for eval_csv in sorted(Path(root).glob("*/eval.csv")):
-            match = RUN_NAME.match(eval_csv.parent.name)
-            if match:
+            if selected(eval_csv.parent, only):
+                match = RUN_NAME.match(eval_csv.parent.name)
                 groups[(match["env"], match["config"])][int(match["seed"])] = read_run(eval_csv.parent)
     return groups
 
@@ -175,7 +183,7 @@ def run_args(run_dir):
     return args
 
 
-def losses_table(roots):
+def losses_table(roots, only=None):
     """Per run, from the eval lines of its stdout.log: the BC distance ||G(s) - pi(s)||^2 and the critic's
     mean Q1(s, pi(s)) on replay states at the best eval and at the last one, and eps(t) times the BC distance
     (the BC term of Eq. 9), its median over the evals from 60% of Tmax to just before Tmax (td3fg runs only)."""
@@ -183,6 +191,8 @@ def losses_table(roots):
              "mean Q1 at best -> last | eps x BC distance, 0.6-0.95 Tmax |", "|---|---|---|---|---|---|"]
     for root in roots:
         for log in sorted(Path(root).glob("*/stdout.log")):
+            if only is not None and not selected(log.parent, only):
+                continue
             rows = []
             for m in filter(None, map(EVAL_LINE.match, log.read_text().splitlines())):
                 losses = dict(zip(m[4].split()[::2], map(float, m[4].split()[1::2])))
@@ -306,10 +316,13 @@ def main(argv=None):
     p = argparse.ArgumentParser(description="Learning curves and a results table from td3fg.py runs.")
     p.add_argument("roots", nargs="+", help="folders holding run folders <env>__<config>__s<seed>/")
     p.add_argument("--out", default="results", help="where the PNGs go")
+    p.add_argument("--only", nargs="+", default=None, metavar="PATTERN",
+                   help="only the runs whose <env>__<config> matches one of these shell patterns, e.g. 'walker2d__*'")
     args = p.parse_args(argv)
-    groups = load_groups(args.roots)
+    groups = load_groups(args.roots, args.only)
     if not groups:
-        raise SystemExit(f"plot.py: error: no <env>__<config>__s<seed>/eval.csv under {', '.join(args.roots)}")
+        raise SystemExit(f"plot.py: error: no <env>__<config>__s<seed>/eval.csv under {', '.join(args.roots)}"
+                         + (f" matching {' '.join(args.only)}" if args.only else ""))
     Path(args.out).mkdir(parents=True, exist_ok=True)
     for path in plot(groups, args.out) + critic_plot(groups, args.out):
         print(f"wrote {path}")
@@ -318,7 +331,7 @@ def main(argv=None):
     if tallies := tally_table(groups):
         print(tallies)
         print()
-    print(losses_table(args.roots))
+    print(losses_table(args.roots, args.only))
     if critic_checked(groups):
         print()
         print(critic_table(groups))
