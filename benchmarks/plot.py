@@ -9,8 +9,8 @@ the mean over seeds with a 95% bootstrap band. Prints a markdown table per group
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
 interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
 generator's own score. For the groups with more than three seeds, running tallies over their first 5, 7, ...
-seeds: the final and last-3 means, the seeds a config ends ahead of and behind the default on, and whether the
-intervals are apart. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
+seeds: the final and last-3 means, the seeds a config ends ahead of and behind the default on, and how far
+apart the intervals are. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
 last eval, and the BC term eps(t) x BC distance before Tmax, read from its stdout.log and args.json. For
 runs whose eval.csv has the critic check (q1_start, value_start), also <out>/<env>-critic.png and a table of
 the critic's estimate at the eval start states against the policy's true discounted value there.
@@ -59,17 +59,19 @@ def generator_return(run_dir):
 
 
 def selected(run_dir, only):
-    """Whether a run folder's <env>__<config> matches one of the shell patterns in only (all when None)."""
+    """A run folder's name match (env, config, seed) if its <env>__<config> matches one of the shell patterns
+    in only (any, when only is None), else None."""
     match = RUN_NAME.match(run_dir.name)
-    return bool(match) and (only is None or any(fnmatch(f"{match['env']}__{match['config']}", o) for o in only))
+    if match and (only is None or any(fnmatch(f"{match['env']}__{match['config']}", o) for o in only)):
+        return match
+    return None
 
 
 def load_groups(roots, only=None):
     groups = defaultdict(dict)
     for root in roots:
         for eval_csv in sorted(Path(root).glob("*/eval.csv")):
-            if selected(eval_csv.parent, only):
-                match = RUN_NAME.match(eval_csv.parent.name)
+            if match := selected(eval_csv.parent, only):
                 groups[(match["env"], match["config"])][int(match["seed"])] = read_run(eval_csv.parent)
     return groups
 
@@ -107,7 +109,11 @@ def summary(runs):
 
 
 def fmt(values):
-    mean, low, high = bootstrap_ci(values)
+    return fmt_ci(bootstrap_ci(values))
+
+
+def fmt_ci(ci):
+    mean, low, high = ci
     return f"{mean:.0f} [{low:.0f}, {high:.0f}]"
 
 
@@ -155,18 +161,18 @@ def tally_table(groups):
         many = {config: runs for (e, config), runs in sorted(groups.items()) if e == env and len(runs) > 3}
         for n in sorted({*range(5, max(map(len, many.values()), default=0) + 1, 2), *map(len, many.values())}):
             first = {config: first_seeds(runs, n) for config, runs in many.items() if len(runs) >= n}
-            base = first.get(DEFAULT_CONFIG)
+            # per config: {seed: final return} and the final and last-3 CIs, the default's among them
+            stats = {}
             for config, runs in first.items():
                 s = summary(runs)
+                stats[config] = (dict(zip(runs, s["final"])), bootstrap_ci(s["final"]), bootstrap_ci(s["last3"]))
+            base = stats.get(DEFAULT_CONFIG)
+            for config, (final, final_ci, last3_ci) in stats.items():
                 cells = ["–", "–", "–"]
-                if base is not None and config != DEFAULT_CONFIG and runs.keys() == base.keys():
-                    b = summary(base)
-                    final, base_final = dict(zip(runs, s["final"])), dict(zip(base, b["final"]))
-                    ahead = sum(final[seed] > base_final[seed] for seed in runs)
-                    cells = [f"{ahead} / {n - ahead}",
-                             interval_gap(bootstrap_ci(s["final"]), bootstrap_ci(b["final"])),
-                             interval_gap(bootstrap_ci(s["last3"]), bootstrap_ci(b["last3"]))]
-                lines.append(f"| {env} | {n} | {config} | {fmt(s['final'])} | {fmt(s['last3'])} | "
+                if base is not None and config != DEFAULT_CONFIG and final.keys() == base[0].keys():
+                    ahead = sum(final[seed] > base[0][seed] for seed in final)
+                    cells = [f"{ahead} / {n - ahead}", interval_gap(final_ci, base[1]), interval_gap(last3_ci, base[2])]
+                lines.append(f"| {env} | {n} | {config} | {fmt_ci(final_ci)} | {fmt_ci(last3_ci)} | "
                              f"{' | '.join(cells)} |")
     return "\n".join(lines) if len(lines) > 2 else ""
 
