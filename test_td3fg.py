@@ -1227,7 +1227,8 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd", "bf16"],
-                                   ("<!-- bf16 table -->", "<!-- bf16 halfcheetah table -->"), False),
+                                   ("<!-- bf16 table -->", "<!-- bf16 halfcheetah table -->",
+                                    "<!-- bf16 ant table -->"), False),
                                   (["runs", "more-seeds-walker2d-amd", "bf16"],
                                    ("<!-- bf16 walker2d table -->",), False)):
         benchmarks.plot.main([str(results / root) for root in roots] + ["--out", str(tmp_path)])
