@@ -1220,6 +1220,7 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                             "<!-- 1m critic table -->"), True),
                                   (["1m", "1m-bf16"], ("<!-- 1m bf16 table -->", "<!-- 1m bf16 door table -->"),
                                    False),
+                                  (["1m-avx512", "1m-bf16"], ("<!-- 1m avx512 door table -->",), False),
                                   (["runs", "more-seeds"], ("<!-- more-seeds table -->",), False),
                                   (["runs", "more-seeds", "more-seeds-amd"], ("<!-- more-seeds-amd table -->",),
                                    False),
