@@ -229,15 +229,20 @@ def check_args(args, given):
         raise UserError(f"--algo {args.algo} needs demonstrations; drop --dataset none")
     if args.algo == "td3" and "dataset" in given and args.dataset != "none":
         raise UserError("--algo td3 uses no demonstrations; drop --dataset")
+    if args.eval_every > args.total_timesteps:
+        print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
+              f"{args.total_timesteps} steps; evaluating at the end only", file=sys.stderr)
+
+
+def check_machine(args):
+    """What this machine must have for the run: the device, and bfloat16 matmuls for --bf16. Apart from
+    check_args, so that benchmarks/plot.py can read any run's args.json on any machine."""
     try:  # a device this torch cannot allocate on fails here, before the run folder is made
         torch.empty(0, device=args.device)
     except (RuntimeError, AssertionError, NotImplementedError) as e:
         raise UserError(f"--device {args.device} cannot be used: {str(e).splitlines()[0][:200]}") from None
     if args.bf16 and (args.device != "cpu" or not has_bf16_matmuls()):
         raise UserError("--bf16 needs --device cpu on a CPU with bfloat16 support in oneDNN (AVX-512 or AMX)")
-    if args.eval_every > args.total_timesteps:
-        print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
-              f"{args.total_timesteps} steps; evaluating at the end only", file=sys.stderr)
 
 
 def flag(name):
@@ -1294,6 +1299,7 @@ def main(argv=None):
         if args.resume:
             args = resume_args(parser, args, given, args.resume)
         check_args(args, given)
+        check_machine(args)
         with flushed_denormals():
             train(args)
     except UserError as e:

@@ -549,6 +549,14 @@ def test_bf16_on_a_cpu_without_bfloat16_matmuls_is_a_one_line_error(tmp_path, ca
     assert not (tmp_path / "runs").exists()
 
 
+def test_plot_py_reads_a_bf16_runs_args_on_a_cpu_without_bfloat16_matmuls(tmp_path, monkeypatch):
+    import benchmarks.plot
+    monkeypatch.setattr(td3fg, "has_bf16_matmuls", lambda: False)
+    (tmp_path / "args.json").write_text(json.dumps({"args": {"bf16": True, "total_timesteps": 1000}}))
+    args = benchmarks.plot.run_args(tmp_path)  # the machine checks are td3fg.py's, for a run it starts
+    assert args.bf16 and args.t_max == 1000
+
+
 def test_an_env_that_fails_to_build_is_a_one_line_error(monkeypatch):
     def broken(env_id):  # as FetchReach-v4 with this install's mujoco: an assert inside the env's constructor
         raise AssertionError
