@@ -1298,8 +1298,8 @@ def main(argv=None):
         given = given_flags(argv)
         if args.resume:
             args = resume_args(parser, args, given, args.resume)
+        check_machine(args)  # first: a machine it cannot run on is the one error, without check_args' warning
         check_args(args, given)
-        check_machine(args)
         with flushed_denormals():
             train(args)
     except UserError as e:
