@@ -1243,13 +1243,13 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                     "<!-- more-seeds-door-amd table -->", "<!-- more-seeds-door-amd tallies -->",
                                     "<!-- bconly hammer table -->", "<!-- bconly hammer tallies -->",
                                     "<!-- bconly door table -->", "<!-- bconly door tallies -->"), False),
-                                  # Door at eighteen seeds: its own run, the union's Door tables being of fifteen
+                                  # Door at eighteen seeds and Hammer at twenty (default and blend): one run of its
+                                  # own, the union above having Door at fifteen seeds and Hammer at eighteen
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd",
-                                    "more-seeds-door-amd", "more-seeds-bconly-door-amd", "more-seeds-door18-amd"],
-                                   ("<!-- door18 table -->", "<!-- door18 tallies -->"), False),
-                                  (["runs", "more-seeds", "more-seeds-amd", "more-seeds-hammer-amd",
-                                    "more-seeds-hammer20-amd"], ("<!-- hammer20 table -->", "<!-- hammer20 tallies -->"),
-                                   False),
+                                    "more-seeds-door-amd", "more-seeds-bconly-door-amd", "more-seeds-door18-amd",
+                                    "more-seeds-hammer-amd", "more-seeds-hammer20-amd"],
+                                   ("<!-- door18 table -->", "<!-- door18 tallies -->", "<!-- hammer20 table -->",
+                                    "<!-- hammer20 tallies -->"), False),
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd", "bf16"],
