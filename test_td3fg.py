@@ -1250,6 +1250,11 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                     "more-seeds-hammer-amd", "more-seeds-hammer20-amd"],
                                    ("<!-- door18 table -->", "<!-- door18 tallies -->", "<!-- hammer20 table -->",
                                     "<!-- hammer20 tallies -->"), False),
+                                  # the three configs at twenty Hammer seeds
+                                  (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd",
+                                    "more-seeds-hammer-amd", "more-seeds-bconly-hammer-amd", "more-seeds-hammer20-amd",
+                                    "more-seeds-bconly-hammer20-amd"],
+                                   ("<!-- bconly hammer20 table -->", "<!-- bconly hammer20 tallies -->"), False),
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd", "bf16"],
