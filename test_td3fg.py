@@ -1250,11 +1250,13 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                     "more-seeds-hammer-amd", "more-seeds-hammer20-amd"],
                                    ("<!-- door18 table -->", "<!-- door18 tallies -->", "<!-- hammer20 table -->",
                                     "<!-- hammer20 tallies -->"), False),
-                                  # the three configs at twenty Hammer seeds
+                                  # the three configs at twenty seeds on Hammer and on Door: every root of both
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd",
                                     "more-seeds-hammer-amd", "more-seeds-bconly-hammer-amd", "more-seeds-hammer20-amd",
-                                    "more-seeds-bconly-hammer20-amd"],
-                                   ("<!-- bconly hammer20 table -->", "<!-- bconly hammer20 tallies -->"), False),
+                                    "more-seeds-bconly-hammer20-amd", "more-seeds-door-amd",
+                                    "more-seeds-bconly-door-amd", "more-seeds-door18-amd", "more-seeds-door20-amd"],
+                                   ("<!-- bconly hammer20 table -->", "<!-- bconly hammer20 tallies -->",
+                                    "<!-- door20 table -->", "<!-- door20 tallies -->"), False),
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd", "bf16"],
