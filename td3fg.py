@@ -229,9 +229,6 @@ def check_args(args, given):
         raise UserError(f"--algo {args.algo} needs demonstrations; drop --dataset none")
     if args.algo == "td3" and "dataset" in given and args.dataset != "none":
         raise UserError("--algo td3 uses no demonstrations; drop --dataset")
-    if args.eval_every > args.total_timesteps:
-        print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
-              f"{args.total_timesteps} steps; evaluating at the end only", file=sys.stderr)
 
 
 def check_machine(args):
@@ -1298,8 +1295,11 @@ def main(argv=None):
         given = given_flags(argv)
         if args.resume:
             args = resume_args(parser, args, given, args.resume)
-        check_machine(args)  # first: a machine it cannot run on is the one error, without check_args' warning
+        check_machine(args)  # first: a machine it cannot run on is the one error
         check_args(args, given)
+        if args.eval_every > args.total_timesteps:  # here, not in check_args, which plot.py runs on old runs
+            print(f"td3fg.py: warning: --eval-every {args.eval_every} is beyond the budget of "
+                  f"{args.total_timesteps} steps; evaluating at the end only", file=sys.stderr)
         with flushed_denormals():
             train(args)
     except UserError as e:

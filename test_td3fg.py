@@ -1022,9 +1022,13 @@ def test_resume_with_changed_flags_needs_force_and_a_new_budget_keeps_tmax(tmp_p
 
 
 def test_eval_every_beyond_the_budget_warns_and_evaluates_at_the_end(tmp_path, capsys):
+    import benchmarks.plot
+
     run_dir = run(tmp_path, "--env-id", DOOR, "--total-timesteps", "250", "--eval-every", "10000")
     assert "warning: --eval-every 10000 is beyond the budget" in capsys.readouterr().err
     assert [int(r["step"]) for r in read_csv(run_dir / "eval.csv")] == [250]
+    assert benchmarks.plot.run_args(run_dir).eval_every == 10000  # plot.py reads the finished run quietly
+    assert capsys.readouterr().err == ""
 
 
 def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
