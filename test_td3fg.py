@@ -1247,19 +1247,18 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                     "<!-- more-seeds-door-amd table -->", "<!-- more-seeds-door-amd tallies -->",
                                     "<!-- bconly hammer table -->", "<!-- bconly hammer tallies -->",
                                     "<!-- bconly door table -->", "<!-- bconly door tallies -->"), False),
-                                  # Door at eighteen seeds and Hammer at twenty (default and blend): one run of its
-                                  # own, the union above having Door at fifteen seeds and Hammer at eighteen
+                                  # Door at eighteen seeds: a run of its own, the union above having fifteen
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd",
-                                    "more-seeds-door-amd", "more-seeds-bconly-door-amd", "more-seeds-door18-amd",
-                                    "more-seeds-hammer-amd", "more-seeds-hammer20-amd"],
-                                   ("<!-- door18 table -->", "<!-- door18 tallies -->", "<!-- hammer20 table -->",
-                                    "<!-- hammer20 tallies -->"), False),
-                                  # the three configs at twenty seeds on Hammer and on Door: every root of both
+                                    "more-seeds-door-amd", "more-seeds-bconly-door-amd", "more-seeds-door18-amd"],
+                                   ("<!-- door18 table -->", "<!-- door18 tallies -->"), False),
+                                  # twenty seeds on Hammer and on Door, every root of both: the default's and the
+                                  # blend's Hammer rows are the same with BC loss only's between them
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd",
                                     "more-seeds-hammer-amd", "more-seeds-bconly-hammer-amd", "more-seeds-hammer20-amd",
                                     "more-seeds-bconly-hammer20-amd", "more-seeds-door-amd",
                                     "more-seeds-bconly-door-amd", "more-seeds-door18-amd", "more-seeds-door20-amd"],
-                                   ("<!-- bconly hammer20 table -->", "<!-- bconly hammer20 tallies -->",
+                                   ("<!-- hammer20 table -->", "<!-- hammer20 tallies -->",
+                                    "<!-- bconly hammer20 table -->", "<!-- bconly hammer20 tallies -->",
                                     "<!-- door20 table -->", "<!-- door20 tallies -->"), False),
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
