@@ -1262,8 +1262,10 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                     "<!-- door20 table -->", "<!-- door20 tallies -->"), False),
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
-                                  (["runs", "more-seeds-halfcheetah-amd"],
-                                   ("<!-- halfcheetah5 table -->", "<!-- halfcheetah5 tallies -->"), False),
+                                  # five seeds on HalfCheetah and on Ant in one run: each env's rows are its own
+                                  (["runs", "more-seeds-halfcheetah-amd", "more-seeds-ant-amd"],
+                                   ("<!-- halfcheetah5 table -->", "<!-- halfcheetah5 tallies -->",
+                                    "<!-- ant5 table -->", "<!-- ant5 tallies -->"), False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd", "bf16"],
                                    ("<!-- bf16 table -->", "<!-- bf16 halfcheetah table -->",
                                     "<!-- bf16 ant table -->"), False),
