@@ -1262,10 +1262,13 @@ def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(t
                                     "<!-- door20 table -->", "<!-- door20 tallies -->"), False),
                                   (["runs", "more-seeds-walker2d-amd"],
                                    ("<!-- walker2d table -->", "<!-- walker2d tallies -->"), False),
-                                  # five seeds on HalfCheetah and on Ant in one run: each env's rows are its own
-                                  (["runs", "more-seeds-halfcheetah-amd", "more-seeds-ant-amd"],
+                                  # five seeds on HalfCheetah and on Ant in one run: each env's rows are its own,
+                                  # BC loss only's between the default's and the blend's
+                                  (["runs", "more-seeds-halfcheetah-amd", "more-seeds-ant-amd",
+                                    "more-seeds-bconly-mujoco-amd"],
                                    ("<!-- halfcheetah5 table -->", "<!-- halfcheetah5 tallies -->",
-                                    "<!-- ant5 table -->", "<!-- ant5 tallies -->"), False),
+                                    "<!-- ant5 table -->", "<!-- ant5 tallies -->",
+                                    "<!-- bconly mujoco5 table -->", "<!-- bconly mujoco5 tallies -->"), False),
                                   (["runs", "more-seeds", "more-seeds-amd", "more-seeds-bconly-amd", "bf16"],
                                    ("<!-- bf16 table -->", "<!-- bf16 halfcheetah table -->",
                                     "<!-- bf16 ant table -->"), False),
