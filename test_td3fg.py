@@ -1220,9 +1220,12 @@ def test_plot_sets_the_critics_estimate_beside_the_true_value(tmp_path, capsys):
     assert "door__td3fg__s1 |" not in out.split("evals with Q1(s0) above the true value")[1]
 
 
-def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(tmp_path, capsys):
+def test_results_readme_tables_are_what_plot_py_prints_from_the_committed_runs(tmp_path, capsys, monkeypatch):
     import benchmarks.plot
 
+    # the tables are checked here, the figures by test_plot_writes_curves_and_a_table_with_bootstrap_cis; drawing
+    # them took nine tenths of this test's time
+    monkeypatch.setattr(benchmarks.plot, "save_figures", lambda *args, **kwargs: [])
     results = td3fg.PROJECT_DIR / "results"
     readme = (results / "README.md").read_text()
     # (roots, markers, whole): whole tables appear as printed; the more-seeds tables quote some of the rows
