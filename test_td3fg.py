@@ -1185,6 +1185,27 @@ def test_tally_table_compares_each_seed_with_the_same_seed_of_the_default():
     gap = benchmarks.plot.bootstrap_ci([x + 1000 for x in default])[1] - benchmarks.plot.bootstrap_ci(default)[2]
     assert rows[3][6] == f"apart by {gap:.0f}" and rows[4][6].startswith("overlapping by ")  # final CIs
     assert benchmarks.plot.tally_table({("hammer", "three"): runs(default, range(3))}) == ""  # nothing printed
+    # another baseline: each config against "far", 1000 above the default on every seed
+    rows = [row.strip("| ").split(" | ") for row in benchmarks.plot.tally_table(groups, "far").splitlines()[2:]]
+    assert [row[5] for row in rows] == ["–", "0 / 5", "0 / 5", "–", "0 / 6", "0 / 6"]
+
+
+def test_plot_says_when_no_config_is_the_baseline_of_its_tallies(tmp_path, capsys, monkeypatch):
+    import benchmarks.plot
+
+    monkeypatch.setattr(benchmarks.plot, "save_figures", lambda *args, **kwargs: [])  # the tables alone
+    for config, final in (("mine", 10.0), ("other", 20.0)):
+        for seed in range(4):
+            (tmp_path / f"hammer__{config}__s{seed}").mkdir()
+            td3fg.write_eval_csv(tmp_path / f"hammer__{config}__s{seed}" / "eval.csv",
+                                 [td3fg.eval_row(1000, final + seed, 0.0, 0.0, None)])
+    benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out")])
+    out, err = capsys.readouterr()
+    assert "| hammer | 4 | other |" in out and "no config 'qnorm-bcfloor0.25' with more than three seeds" in err
+    benchmarks.plot.main([str(tmp_path), "--out", str(tmp_path / "out"), "--baseline", "mine"])
+    out, err = capsys.readouterr()
+    assert err == "" and [row.split(" | ")[5] for row in out.splitlines() if row.startswith("| hammer | 4 |")] == \
+        ["–", "4 / 0"]
 
 
 def test_plot_only_keeps_the_runs_whose_env_and_config_match(tmp_path, capsys):

@@ -9,8 +9,9 @@ the mean over seeds with a 95% bootstrap band. Prints a markdown table per group
 the last three evals, and the best eval, each as the mean over seeds with a 95% bootstrap CI, plus the
 interquartile mean (IQM) of the final returns over seeds, the D4RL-normalized scores (mean over seeds) and the
 generator's own score. For the groups with more than three seeds, running tallies over their first 5, 7, ...
-seeds: the final and last-3 means, the seeds a config ends ahead of and behind the default on, and how far
-apart the intervals are. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
+seeds: the final and last-3 means, the seeds a config ends ahead of and behind the default on (the config
+--baseline names; qnorm-bcfloor0.25, the sweeps' name for td3fg.py's defaults), and how far apart the
+intervals are. Then, per td3fg run, the BC distance and the critic's mean Q1 at its best and at its
 last eval, and the BC term eps(t) x BC distance before Tmax, read from its stdout.log and args.json. For
 runs whose eval.csv has the critic check (q1_start, value_start), also <out>/<env>-critic.png and a table of
 the critic's estimate at the eval start states against the policy's true discounted value there.
@@ -150,11 +151,11 @@ def first_seeds(runs, n):
     return {seed: r for seed, r in runs.items() if seed in lowest}
 
 
-def tally_table(groups):
+def tally_table(groups, baseline=DEFAULT_CONFIG):
     """Running tallies of the groups with more than three seeds, as seeds were added: over their first n seeds
-    (n = 5, 7, ...; the last row all of them), the final and last-3 means with 95% CIs, and against the default
-    config on the same seeds, the seeds a config ends ahead of and behind it and how far apart the intervals
-    are."""
+    (n = 5, 7, ...; the last row all of them), the final and last-3 means with 95% CIs, and against the
+    BASELINE config ("the default" in the table) on the same seeds, the seeds a config ends ahead of and behind
+    it and how far apart the intervals are."""
     lines = ["| env | seeds | config | final | mean of last 3 | ends ahead / behind the default | "
              "final CI against the default's | last-3 CI against the default's |", "|---|---|---|---|---|---|---|---|"]
     for env in sorted({env for env, _ in groups}):
@@ -166,10 +167,10 @@ def tally_table(groups):
             for config, runs in first.items():
                 s = summary(runs)
                 stats[config] = (dict(zip(runs, s["final"])), bootstrap_ci(s["final"]), bootstrap_ci(s["last3"]))
-            base = stats.get(DEFAULT_CONFIG)
+            base = stats.get(baseline)
             for config, (final, final_ci, last3_ci) in stats.items():
                 cells = ["–", "–", "–"]
-                if base is not None and config != DEFAULT_CONFIG and final.keys() == base[0].keys():
+                if base is not None and config != baseline and final.keys() == base[0].keys():
                     ahead = sum(final[seed] > base[0][seed] for seed in final)
                     cells = [f"{ahead} / {n - ahead}", interval_gap(final_ci, base[1]), interval_gap(last3_ci, base[2])]
                 lines.append(f"| {env} | {n} | {config} | {fmt_ci(final_ci)} | {fmt_ci(last3_ci)} | "
@@ -324,6 +325,8 @@ def main(argv=None):
     p.add_argument("--out", default="results", help="where the PNGs go")
     p.add_argument("--only", nargs="+", default=None, metavar="PATTERN",
                    help="only the runs whose <env>__<config> matches one of these shell patterns, e.g. 'walker2d__*'")
+    p.add_argument("--baseline", default=DEFAULT_CONFIG, metavar="CONFIG",
+                   help="the config the tallies compare the others with, seed by seed")
     args = p.parse_args(argv)
     groups = load_groups(args.roots, args.only)
     if not groups:
@@ -334,9 +337,12 @@ def main(argv=None):
         print(f"wrote {path}")
     print(table(groups))
     print()
-    if tallies := tally_table(groups):
+    if tallies := tally_table(groups, args.baseline):
         print(tallies)
         print()
+        if not any(config == args.baseline and len(runs) > 3 for (_, config), runs in groups.items()):
+            print(f"plot.py: no config {args.baseline!r} with more than three seeds, so the tallies compare "
+                  f"nothing; name the one to compare with --baseline", file=sys.stderr)
     print(losses_table(args.roots, args.only))
     if critic_checked(groups):
         print()
