@@ -1113,6 +1113,15 @@ def test_sweep_takes_a_config_of_one_flag(tmp_path, capsys):
                                                              "door__paper__s0 --torch-threads 1 --no-q-norm"]
 
 
+def test_sweep_says_why_a_run_failed(tmp_path, capsys):
+    import benchmarks.sweep as sweep
+
+    assert sweep.main(["--envs", "NoSuchEnv-v0", "--seeds", "0", "--config", "plain", "", "--runs-dir",
+                       str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert "failed: nosuchenv__plain__s0" in out and "nosuchenv__plain__s0: td3fg.py: error: unknown env id" in out
+
+
 def test_sweep_on_ray_if_installed(tmp_path):
     ray = pytest.importorskip("ray")
     try:

@@ -137,6 +137,10 @@ def main(argv=None):
         if args.publish and finished(run_dir, args.total_timesteps):
             publish(run_dir, args.publish)
     print(f"{len(todo) - len(failed)} runs completed" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    for name in failed:  # why, from the last line of its log (on this machine; a Ray worker keeps its own)
+        log = Path(args.runs_dir) / name / "stdout.log"
+        last = log.read_text().strip().splitlines()[-1:] if log.exists() else []
+        print(f"  {name}: {last[0] if last else 'no stdout.log on this machine'}")
     return 1 if failed else 0
 
 
