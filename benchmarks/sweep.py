@@ -132,15 +132,16 @@ def main(argv=None):
     else:
         with ThreadPoolExecutor(max_workers=max(args.parallel, 1)) as pool:
             codes = list(pool.map(lambda job: run_one(*job), todo))
-    failed = [run_dir.name for (run_dir, _), code in zip(todo, codes) if code != 0]
+    failed = [run_dir for (run_dir, _), code in zip(todo, codes) if code != 0]
     for run_dir, _ in todo + done:
         if args.publish and finished(run_dir, args.total_timesteps):
             publish(run_dir, args.publish)
-    print(f"{len(todo) - len(failed)} runs completed" + (f"; failed: {', '.join(failed)}" if failed else ""))
-    for name in failed:  # why, from the last line of its log (on this machine; a Ray worker keeps its own)
-        log = Path(args.runs_dir) / name / "stdout.log"
+    print(f"{len(todo) - len(failed)} runs completed"
+          + (f"; failed: {', '.join(run_dir.name for run_dir in failed)}" if failed else ""))
+    for run_dir in failed:  # why, from the last line of its log (on this machine; a Ray worker keeps its own)
+        log = run_dir / "stdout.log"
         last = log.read_text().strip().splitlines()[-1:] if log.exists() else []
-        print(f"  {name}: {last[0] if last else 'no stdout.log on this machine'}")
+        print(f"  {run_dir.name}: {last[0] if last else 'no stdout.log on this machine'}")
     return 1 if failed else 0
 
 
