@@ -151,6 +151,11 @@ def first_seeds(runs, n):
     return {seed: r for seed, r in runs.items() if seed in lowest}
 
 
+def many_seeded(groups):
+    """The groups the tallies cover: those with more than three seeds."""
+    return {key: runs for key, runs in sorted(groups.items()) if len(runs) > 3}
+
+
 def tally_table(groups, baseline=DEFAULT_CONFIG):
     """Running tallies of the groups with more than three seeds, as seeds were added: over their first n seeds
     (n = 5, 7, ...; the last row all of them), the final and last-3 means with 95% CIs, and against the
@@ -158,8 +163,9 @@ def tally_table(groups, baseline=DEFAULT_CONFIG):
     it and how far apart the intervals are."""
     lines = ["| env | seeds | config | final | mean of last 3 | ends ahead / behind the default | "
              "final CI against the default's | last-3 CI against the default's |", "|---|---|---|---|---|---|---|---|"]
-    for env in sorted({env for env, _ in groups}):
-        many = {config: runs for (e, config), runs in sorted(groups.items()) if e == env and len(runs) > 3}
+    tallied = many_seeded(groups)
+    for env in sorted({env for env, _ in tallied}):
+        many = {config: runs for (e, config), runs in tallied.items() if e == env}
         for n in sorted({*range(5, max(map(len, many.values()), default=0) + 1, 2), *map(len, many.values())}):
             first = {config: first_seeds(runs, n) for config, runs in many.items() if len(runs) >= n}
             # per config: {seed: final return} and the final and last-3 CIs, the default's among them
@@ -340,7 +346,7 @@ def main(argv=None):
     if tallies := tally_table(groups, args.baseline):
         print(tallies)
         print()
-        if not any(config == args.baseline and len(runs) > 3 for (_, config), runs in groups.items()):
+        if not any(config == args.baseline for _, config in many_seeded(groups)):
             print(f"plot.py: no config {args.baseline!r} with more than three seeds, so the tallies compare "
                   f"nothing; name the one to compare with --baseline", file=sys.stderr)
     print(losses_table(args.roots, args.only))
